@@ -1,0 +1,105 @@
+"""Every generated derivative against central finite differences of the level below."""
+
+import numpy as np
+import pytest
+
+from tests import builders
+
+MODELS = {
+    "pendulum": builders.pendulum,
+    "spatial_chain": builders.spatial_chain,
+    "string_arm": builders.string_arm,
+    "closed3d": builders.closed_chain_3d,
+}
+
+EPS = 1e-6
+
+
+@pytest.fixture(scope="module", params=sorted(MODELS))
+def model(request):
+    return MODELS[request.param]()
+
+
+def _state(model, seed):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-1, 1, model.nq), rng.uniform(-1, 1, model.nq)
+
+
+def _fd(fun, x, eps=EPS):
+    """Central differences of an array-valued fun: derivative axis last."""
+    cols = []
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = eps
+        cols.append((fun(x + e) - fun(x - e)) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def _close(a, b, rel=1e-7):
+    scale = max(1.0, np.abs(b).max())
+    assert np.abs(a - b).max() <= rel * scale * 10, (np.abs(a - b).max(), scale)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_lag2_first_derivatives(model, seed):
+    k = model.kernels()
+    q, dq = _state(model, seed)
+    out = k.lag2(q, dq)
+    _close(out["Lq"], _fd(lambda x: np.atleast_1d(k.lag2(x, dq)["L"]), q)[0])
+    _close(out["Ldq"], _fd(lambda x: np.atleast_1d(k.lag2(q, x)["L"]), dq)[0])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_lag2_second_derivatives(model, seed):
+    k = model.kernels()
+    q, dq = _state(model, seed)
+    out = k.lag2(q, dq)
+    _close(out["Lqq"], _fd(lambda x: k.lag2(x, dq)["Lq"], q))
+    _close(out["Lqdq"], _fd(lambda x: k.lag2(q, x)["Lq"], dq))
+    _close(out["Ldqdq"], _fd(lambda x: k.lag2(q, x)["Ldq"], dq))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_lag3(model, seed):
+    k = model.kernels()
+    q, dq = _state(model, seed)
+    out = k.lag3(q, dq)
+    _close(out["Lqqq"], _fd(lambda x: k.lag2(x, dq)["Lqq"], q))
+    _close(out["Lqqdq"], _fd(lambda x: k.lag2(q, x)["Lqq"], dq))  # [k, l, j]
+    _close(out["Lqdqdq"], np.moveaxis(_fd(lambda x: k.lag2(x, dq)["Ldqdq"], q), -1, 0))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_constraint_derivatives(model, seed):
+    if model.nc == 0:
+        pytest.skip("no constraints")
+    k = model.kernels()
+    q, _ = _state(model, seed)
+    _close(k.con1(q)["Dh"], _fd(lambda x: k.con1(x)["h"], q))
+    _close(k.con2(q)["D2h"], _fd(lambda x: k.con1(x)["Dh"], q))
+    _close(k.con3(q)["D3h"], _fd(lambda x: k.con2(x)["D2h"], q))
+
+
+def test_backends_agree(model):
+    c, n = model.kernels("c"), model.kernels("numpy")
+    rng = np.random.default_rng(5)
+    Q, DQ = rng.uniform(-1, 1, (7, model.nq)), rng.uniform(-1, 1, (7, model.nq))
+    for fn in ("lag2", "lag3"):
+        a, b = getattr(c, fn)(Q, DQ), getattr(n, fn)(Q, DQ)
+        for key in a:
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-12, atol=1e-12)
+    for fn in ("con1", "con2", "con3", "frames"):
+        a, b = getattr(c, fn)(Q), getattr(n, fn)(Q)
+        for key in a:
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-12, atol=1e-12)
+
+
+def test_batched_equals_single(model):
+    k = model.kernels()
+    rng = np.random.default_rng(9)
+    Q, DQ = rng.uniform(-1, 1, (4, model.nq)), rng.uniform(-1, 1, (4, model.nq))
+    batch = k.lag2(Q, DQ)
+    for i in range(4):
+        one = k.lag2(Q[i], DQ[i])
+        for key in one:
+            np.testing.assert_array_equal(batch[key][i], one[key])

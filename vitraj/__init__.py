@@ -1,0 +1,31 @@
+"""vitraj: discrete mechanics and projection-operator trajectory optimization for
+string-driven mechanisms (marionettes).
+
+Public entry points are imported lazily so that ``import vitraj`` stays cheap:
+``load_model``, ``ModelBuilder``, ``Model``, ``MidpointVI``, ``ConvergenceError``,
+``from_urdf``.
+"""
+
+__version__ = "0.1.0"
+
+_LAZY = {
+    "Model": ("vitraj.model.model", "Model"),
+    "ModelBuilder": ("vitraj.model.model", "ModelBuilder"),
+    "ModelError": ("vitraj.model.model", "ModelError"),
+    "load_model": ("vitraj.model.files", "load_model"),
+    "from_urdf": ("vitraj.model.pinocchio_io", "from_urdf"),
+    "MidpointVI": ("vitraj.dynamics.vi", "MidpointVI"),
+    "ConvergenceError": ("vitraj.dynamics.vi", "ConvergenceError"),
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        mod, attr = _LAZY[name]
+        return getattr(importlib.import_module(mod), attr)
+    raise AttributeError(f"module 'vitraj' has no attribute {name!r}")
+
+
+__all__ = sorted(_LAZY) + ["__version__"]

@@ -1,0 +1,307 @@
+"""The midpoint variational integrator with holonomic constraints and kinematic inputs.
+
+Discrete Lagrangian and forcing (algorithms.md section 2)::
+
+    L_d(q1, q2) = dt * L(qm, v),   qm = (q1 + q2)/2,   v = (q2 - q1)/dt
+    f-(q1, q2, u1) = dt * F(qm, v, u1),   f+ = 0,   F = -c * dq + B u
+
+One step maps ``(q1, p1)`` with force inputs ``u1`` and the next kinematic
+configuration ``rho1 = q2[kinematic]`` to ``(q2, p2, lam1)`` by solving, for the
+dynamic rows only::
+
+    p1 + D1 L_d(q1, q2) + f-  - Dh(q1)^T lam1 = 0,      h(q2) = 0
+
+by Newton on ``(q2[dynamic], lam1)`` with the exact Jacobian, then
+``p2 = D2 L_d(q1, q2)``. Momenta ``p`` are over the dynamic configurations only.
+Kinematic velocities are ``v_k = (q_k[K] - q_{k-1}[K]) / dt``.
+
+With the C backend, the whole Newton loop (and the simulation loop) runs in the
+model's generated library; the numpy backend runs the same algorithm in Python.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from dataclasses import dataclass
+
+import numpy as np
+
+STATUS = {0: "converged", 1: "maximum iterations reached", 2: "singular Jacobian",
+          3: "non-finite residual (NaN or inf)"}
+
+
+class ConvergenceError(RuntimeError):
+    """The integrator's Newton solve did not converge.
+
+    Attributes
+    ----------
+    step : int
+        Index of the failing step (0 = the step from ``q[0]`` to ``q[1]``).
+    residual : float
+        Infinity norm of the residual at the last iterate.
+    iterations : int
+        Newton iterations performed.
+    reason : str
+    """
+
+    def __init__(self, step, residual, iterations, reason):
+        self.step, self.residual, self.iterations, self.reason = int(step), float(residual), int(iterations), reason
+        super().__init__(f"midpoint VI step {self.step} failed: {reason} "
+                         f"(residual {self.residual:.3e} after {self.iterations} Newton iterations)")
+
+
+@dataclass
+class Trajectory:
+    """A discrete trajectory of the midpoint VI.
+
+    Attributes
+    ----------
+    t : ndarray (N+1,)
+    q : ndarray (N+1, nq)
+        All configurations.
+    p : ndarray (N+1, nd)
+        Discrete momenta of the dynamic configurations.
+    v : ndarray (N+1, nk)
+        Kinematic velocities ``(q_k[K] - q_{k-1}[K]) / dt`` (``v[0]`` is given).
+    rho : ndarray (N, nk)
+        Kinematic inputs ``rho_k = q_{k+1}[K]``.
+    u : ndarray (N, nu)
+        Force inputs.
+    lam : ndarray (N, nc)
+        Constraint multipliers of each step (force ``+Dh^T lam``, dt-scaled impulse).
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    rho: np.ndarray
+    u: np.ndarray
+    lam: np.ndarray
+
+
+def _dp(a):
+    return a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+
+class MidpointVI:
+    """Midpoint variational integrator of ``model`` with time step ``dt``.
+
+    Parameters
+    ----------
+    model : Model
+    dt : float
+        Time step (s).
+    tol : float
+        Newton tolerance on the infinity norm of the step residual (momentum units
+        for the dynamic rows, constraint units for h).
+    max_iter : int
+        Newton iteration limit per step.
+    backend : {"auto", "c", "numpy"}
+    """
+
+    def __init__(self, model, dt, tol=1e-10, max_iter=30, backend="auto"):
+        if not (dt > 0 and np.isfinite(dt)):
+            raise ValueError(f"dt must be a positive number, got {dt!r}")
+        self.model = model
+        self.dt = float(dt)
+        self.tol = float(tol)
+        self.max_iter = int(max_iter)
+        self.kernels = model.kernels(backend)
+        self.D = model.dynamic_indices
+        self.K = model.kinematic_indices
+        self.damping = model.damping_vector()
+        self.Bmat = model.input_matrix()
+        self._lib = self.kernels.lib if self.kernels.backend == "c" else None
+        if self._lib is not None:
+            self._lib.vt_simulate.restype = ctypes.c_int
+            self._lib.vt_simulate.argtypes = [ctypes.c_double, ctypes.c_long] + \
+                [ctypes.POINTER(ctypes.c_double)] * 5 + [ctypes.c_double, ctypes.c_int,
+                                                         ctypes.POINTER(ctypes.c_double)]
+
+    # ------------------------------------------------------------ one step
+    def residual(self, q1, p1, u1, q2, lam):
+        """Step residual ``(R1 over dynamic rows, h(q2))`` and its Jacobian with respect
+        to ``(q2[dynamic], lam)``."""
+        m, dt, D = self.model, self.dt, self.D
+        qm, v = 0.5 * (q1 + q2), (q2 - q1) / dt
+        lg = self.kernels.lag2(qm, v)
+        c1, c2 = self.kernels.con1(q1), self.kernels.con1(q2)
+        F = -self.damping * (q2 - q1) + dt * (self.Bmat @ u1)
+        R1 = (p1 + 0.5 * dt * lg["Lq"][D] - lg["Ldq"][D] + F[D] - c1["Dh"][:, D].T @ lam)
+        R = np.concatenate([R1, c2["h"]])
+        M = (0.25 * dt * lg["Lqq"] + 0.5 * lg["Lqdq"] - 0.5 * lg["Lqdq"].T - lg["Ldqdq"] / dt
+             - np.diag(self.damping))[np.ix_(D, D)]
+        nc = m.nc
+        J = np.block([[M, -c1["Dh"][:, D].T], [c2["Dh"][:, D], np.zeros((nc, nc))]])
+        return R, J, lg
+
+    def _step_numpy(self, k, q1, p1, u1, rho1, q2_guess, lam_guess):
+        q2 = np.array(q2_guess, dtype=float)
+        q2[self.K] = rho1
+        lam = np.array(lam_guess, dtype=float)
+        nd = self.model.nd
+        for it in range(self.max_iter + 1):
+            R, J, lg = self.residual(q1, p1, u1, q2, lam)
+            res = np.abs(R).max() if R.size else 0.0
+            if not np.isfinite(res):
+                raise ConvergenceError(k, res, it, STATUS[3])
+            if res <= self.tol:
+                p2 = 0.5 * self.dt * lg["Lq"][self.D] + lg["Ldq"][self.D]
+                return q2, p2, lam
+            if it == self.max_iter:
+                raise ConvergenceError(k, res, it, STATUS[1])
+            try:
+                delta = np.linalg.solve(J, -R)
+            except np.linalg.LinAlgError:
+                raise ConvergenceError(k, res, it, STATUS[2]) from None
+            q2[self.D] += delta[:nd]
+            lam = lam + delta[nd:]
+        raise AssertionError("unreachable")
+
+    def step(self, q1, p1, u1=None, rho1=None, q2_guess=None, lam_guess=None):
+        """One step: returns ``(q2, p2, lam1)``. Raises :class:`ConvergenceError`."""
+        q1 = np.asarray(q1, float)
+        traj = self.simulate(q1, 1, rho=None if rho1 is None else np.atleast_2d(rho1),
+                             u=None if u1 is None else np.atleast_2d(u1), p0=p1,
+                             q1_guess=q2_guess, lam_guess=lam_guess)
+        return traj.q[1], traj.p[1], traj.lam[0]
+
+    # ----------------------------------------------------------- simulate
+    def initial_momentum(self, q0, dq0):
+        """Discrete momentum ``p0 = -D1 L_d(q0, q0 + dt dq0) - f-`` consistent with a
+        first step that moves at velocity ``dq0`` (a second-order consistent start)."""
+        q0, dq0 = np.asarray(q0, float), np.asarray(dq0, float)
+        q1 = q0 + self.dt * dq0
+        lg = self.kernels.lag2(0.5 * (q0 + q1), dq0)
+        F = -self.damping * (q1 - q0)
+        return -(0.5 * self.dt * lg["Lq"] - lg["Ldq"] + F)[self.D]
+
+    def simulate(self, q0, steps, rho=None, u=None, dq0=None, p0=None, q1_guess=None, lam_guess=None):
+        """Simulate ``steps`` steps from ``q0``.
+
+        Parameters
+        ----------
+        q0 : array (nq,)
+            Initial configuration (should satisfy the constraints).
+        steps : int
+        rho : array (steps, nk), optional
+            Kinematic inputs ``rho_k = q_{k+1}[K]``; default: held at ``q0[K]``.
+        u : array (steps, nu), optional
+            Force inputs; default zero.
+        dq0 : array (nq,), optional
+            Initial velocity (default zero), used for ``p0`` (unless given) and ``v0``.
+        p0 : array (nd,), optional
+            Initial discrete momentum.
+
+        Returns
+        -------
+        Trajectory
+        """
+        m = self.model
+        q0 = np.asarray(q0, dtype=float).reshape(m.nq)
+        steps = int(steps)
+        dq0 = np.zeros(m.nq) if dq0 is None else np.asarray(dq0, float).reshape(m.nq)
+        rho = np.tile(q0[self.K], (steps, 1)) if rho is None else np.asarray(rho, float).reshape(steps, m.nk)
+        u = np.zeros((steps, m.nu)) if u is None else np.asarray(u, float).reshape(steps, m.nu)
+        p0 = self.initial_momentum(q0, dq0) if p0 is None else np.asarray(p0, float).reshape(m.nd)
+        q = np.zeros((steps + 1, m.nq))
+        p = np.zeros((steps + 1, m.nd))
+        nc1 = max(m.nc, 1)
+        lam = np.zeros((max(steps, 1), nc1))
+        q[0], p[0] = q0, p0
+        if steps > 0:
+            q[1] = q0 + self.dt * dq0 if q1_guess is None else q1_guess
+            if lam_guess is not None and m.nc:
+                lam[0, :m.nc] = lam_guess
+        if self._lib is not None:
+            info = np.zeros(3)
+            st = self._lib.vt_simulate(self.dt, steps, _dp(q), _dp(p), _dp(np.ascontiguousarray(rho)),
+                                       _dp(np.ascontiguousarray(u)), _dp(lam), self.tol, self.max_iter,
+                                       _dp(info))
+            if st != 0:
+                raise ConvergenceError(info[0], info[2], info[1], STATUS.get(st, f"status {st}"))
+        else:
+            for k in range(steps):
+                guess = q[1] if k == 0 else 2 * q[k] - q[k - 1]
+                lg = lam[0, :m.nc] if k == 0 else lam[k - 1, :m.nc]
+                q[k + 1], p[k + 1], lam[k, :m.nc] = self._step_numpy(k, q[k], p[k], u[k], rho[k], guess, lg)
+        v = np.zeros((steps + 1, m.nk))
+        v[0] = dq0[self.K]
+        v[1:] = np.diff(q[:, self.K], axis=0) / self.dt
+        t = np.arange(steps + 1) * self.dt
+        return Trajectory(t, q, p, v, rho, u, lam[:steps, :m.nc])
+
+    # ------------------------------------------------------ starting poses
+    def project(self, q, tol=1e-12, max_iter=50):
+        """Closest configuration (least squares in the dynamic coordinates) that satisfies
+        ``h = 0`` with the kinematic variables held fixed (Gauss-Newton)."""
+        return project_configuration(self.model, q, tol, max_iter)
+
+    def equilibrium(self, q, tol=1e-10, max_iter=100):
+        """Static equilibrium with the kinematic variables held fixed: solves
+        ``dL/dq[D] + Dh[:, D]^T lam = 0``, ``h = 0`` from the guess ``q``."""
+        return static_equilibrium(self.model, q, tol, max_iter)
+
+    # ----------------------------------------------------------- diagnostics
+    def energy(self, traj):
+        """Energy ``T + V`` at the midpoints of each step (the midpoint rule's natural
+        energy), shape (N,)."""
+        q = traj.q
+        qm, v = 0.5 * (q[1:] + q[:-1]), np.diff(q, axis=0) / self.dt
+        lg = self.kernels.lag2(qm, v)
+        return np.einsum("ni,ni->n", lg["Ldq"], v) - lg["L"]
+
+    def constraint_residual(self, traj):
+        """``max |h(q_k)|`` at every sample, shape (N+1,)."""
+        if self.model.nc == 0:
+            return np.zeros(len(traj.q))
+        return np.abs(self.kernels.con1(traj.q)["h"]).max(axis=1)
+
+
+def project_configuration(model, q, tol=1e-12, max_iter=50):
+    """Project ``q`` onto ``h(q) = 0`` moving only dynamic configurations (minimum-norm
+    Gauss-Newton steps). Raises :class:`ConvergenceError` (step = -1) on failure."""
+    q = np.array(q, dtype=float)
+    if model.nc == 0:
+        return q
+    D = model.dynamic_indices
+    k = model.kernels()
+    res = np.inf
+    for it in range(max_iter):
+        c = k.con1(q)
+        res = np.abs(c["h"]).max()
+        if res <= tol:
+            return q
+        A = c["Dh"][:, D]
+        q[D] -= np.linalg.lstsq(A, c["h"], rcond=None)[0]
+        if not np.all(np.isfinite(q)):
+            break
+    raise ConvergenceError(-1, res, max_iter, "could not project the configuration onto the constraints "
+                                              "(unreachable string length?)")
+
+
+def static_equilibrium(model, q, tol=1e-10, max_iter=100):
+    """Static equilibrium with kinematic variables fixed. Returns ``(q, lam)``."""
+    q = project_configuration(model, q)
+    D = model.dynamic_indices
+    k = model.kernels()
+    nd, nc = model.nd, model.nc
+    lam = np.zeros(nc)
+    z = np.zeros(model.nq)
+    res = np.inf
+    for it in range(max_iter):
+        lg = k.lag2(q, z)
+        c1 = k.con1(q)
+        c2 = k.con2(q)
+        R = np.concatenate([lg["Lq"][D] + c1["Dh"][:, D].T @ lam, c1["h"]])
+        res = np.abs(R).max()
+        if res <= tol:
+            return q, lam
+        H = lg["Lqq"][np.ix_(D, D)] + np.einsum("c,cij->ij", lam, c2["D2h"])[np.ix_(D, D)]
+        J = np.block([[H, c1["Dh"][:, D].T], [c1["Dh"][:, D], np.zeros((nc, nc))]])
+        delta = np.linalg.lstsq(J, -R, rcond=None)[0]
+        # damped step: a static equilibrium search can overshoot on a pendulum's top
+        q[D] += delta[:nd]
+        lam = lam + delta[nd:]
+    raise ConvergenceError(-1, res, max_iter, "static equilibrium not found from this guess")

@@ -1,0 +1,526 @@
+"""The immutable :class:`Model` and the :class:`ModelBuilder` that assembles one.
+
+See :mod:`vitraj.model.elements` for the conventions (units, primitives, constraint
+form and sign of constraint forces).
+
+Configuration ordering: ``config_names`` lists the configuration variables in the
+order their frames appear in the tree (depth-first, children in declaration order).
+Every numeric array over configurations (``q``, ``dq``, mass matrix rows, ...) uses this
+order. ``dynamic_names`` and ``kinematic_names`` are the two sub-lists, in the same
+relative order; ``dynamic_indices`` / ``kinematic_indices`` index into ``q``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict
+
+import numpy as np
+
+from .elements import (
+    PRIMITIVES,
+    WORLD,
+    Body,
+    Config,
+    ConfigSpring,
+    Damping,
+    DistanceConstraint,
+    ForceInput,
+    Frame,
+    PlaneConstraint,
+    Point,
+    PointConstraint,
+    PointSpring,
+    as_tuple3,
+    as_tuple33,
+)
+
+
+class ModelError(ValueError):
+    """A model (file or builder call) is malformed.
+
+    The message names the source (file or ``"<builder>"``), the key and the reason.
+    """
+
+    def __init__(self, reason: str, key: str = "", source: str = "<builder>"):
+        self.source, self.key, self.reason = source, key, reason
+        where = f"{source}: {key}: " if key else f"{source}: "
+        super().__init__(where + reason)
+
+
+def _finite(x, key, source, nonneg=False):
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise ModelError(f"expected a number, got {x!r}", key, source) from None
+    if not math.isfinite(v):
+        raise ModelError(f"expected a finite number, got {x!r}", key, source)
+    if nonneg and v < 0:
+        raise ModelError(f"must be non-negative, got {v}", key, source)
+    return v
+
+
+class Model:
+    """An immutable mechanism: a frame tree with bodies, forces and constraints.
+
+    Build one with :class:`ModelBuilder` or :func:`vitraj.load_model`. Numeric
+    methods (``mass_matrix``, ``lagrangian``, ``constraints``) evaluate generated
+    kernels, which are created on first use (see :attr:`kernels`).
+
+    Attributes
+    ----------
+    name : str
+    gravity : ndarray, shape (3,)
+        Uniform gravitational acceleration (m/s^2), e.g. ``(0, -9.8, 0)``.
+    frames, configs, bodies, dampings, force_inputs, springs, constraints : tuple
+    """
+
+    def __init__(self, name, gravity, frames, configs, bodies, dampings, force_inputs,
+                 config_springs, point_springs, constraints, source="<builder>"):
+        self.name = name
+        self.source = source
+        self._gravity = tuple(float(g) for g in gravity)
+        self.frames = tuple(frames)
+        self.configs = tuple(configs)
+        self.bodies = tuple(bodies)
+        self.dampings = tuple(dampings)
+        self.force_inputs = tuple(force_inputs)
+        self.config_springs = tuple(config_springs)
+        self.point_springs = tuple(point_springs)
+        self.constraints = tuple(constraints)
+        self._frame_index = {f.name: i for i, f in enumerate(self.frames)}
+        self._config_index = {c.name: i for i, c in enumerate(self.configs)}
+        self._kernels = {}
+
+    # ------------------------------------------------------------------ names
+    @property
+    def gravity(self) -> np.ndarray:
+        return np.array(self._gravity)
+
+    @property
+    def config_names(self) -> list:
+        return [c.name for c in self.configs]
+
+    @property
+    def dynamic_names(self) -> list:
+        return [c.name for c in self.configs if c.kind == "dynamic"]
+
+    @property
+    def kinematic_names(self) -> list:
+        return [c.name for c in self.configs if c.kind == "kinematic"]
+
+    @property
+    def input_names(self) -> list:
+        return [f.name for f in self.force_inputs]
+
+    @property
+    def constraint_names(self) -> list:
+        """One name per scalar constraint row (``name`` or ``name.x`` for multi-row)."""
+        out = []
+        for c in self.constraints:
+            if c.size == 1:
+                out.append(c.name)
+            else:
+                out.extend(f"{c.name}.{a}" for a in c.axes)
+        return out
+
+    @property
+    def nq(self) -> int:
+        return len(self.configs)
+
+    @property
+    def nd(self) -> int:
+        return len(self.dynamic_names)
+
+    @property
+    def nk(self) -> int:
+        return len(self.kinematic_names)
+
+    @property
+    def nu(self) -> int:
+        return len(self.force_inputs)
+
+    @property
+    def nc(self) -> int:
+        return sum(c.size for c in self.constraints)
+
+    @property
+    def dynamic_indices(self) -> np.ndarray:
+        return np.array([i for i, c in enumerate(self.configs) if c.kind == "dynamic"], dtype=int)
+
+    @property
+    def kinematic_indices(self) -> np.ndarray:
+        return np.array([i for i, c in enumerate(self.configs) if c.kind == "kinematic"], dtype=int)
+
+    def config_index(self, name: str) -> int:
+        try:
+            return self._config_index[name]
+        except KeyError:
+            raise KeyError(f"model {self.name!r} has no configuration {name!r}; "
+                           f"it has {self.config_names}") from None
+
+    def frame(self, name: str) -> Frame:
+        return self.frames[self._frame_index[name]]
+
+    # -------------------------------------------------------------- structure
+    def path(self, frame_name: str) -> list:
+        """Configuration indices on the path from the world to ``frame_name``, root first."""
+        out = []
+        name = frame_name
+        while name != WORLD:
+            f = self.frames[self._frame_index[name]]
+            if f.config is not None:
+                out.append(self._config_index[f.config])
+            name = f.parent
+        return out[::-1]
+
+    def damping_vector(self) -> np.ndarray:
+        """Damping coefficient per configuration, shape (nq,)."""
+        c = np.zeros(self.nq)
+        for d in self.dampings:
+            c[self._config_index[d.config]] += d.coefficient
+        return c
+
+    def input_matrix(self) -> np.ndarray:
+        """Generalized force per unit input, shape (nq, nu): ``F = B u``."""
+        B = np.zeros((self.nq, self.nu))
+        for j, f in enumerate(self.force_inputs):
+            B[self._config_index[f.config], j] = 1.0
+        return B
+
+    def description(self) -> dict:
+        """A canonical, JSON-serializable description (used for hashing and caching)."""
+        return {
+            "name": self.name,
+            "gravity": list(self._gravity),
+            "frames": [asdict(f) for f in self.frames],
+            "configs": [asdict(c) for c in self.configs],
+            "bodies": [asdict(b) for b in self.bodies],
+            "dampings": [asdict(d) for d in self.dampings],
+            "force_inputs": [asdict(f) for f in self.force_inputs],
+            "config_springs": [asdict(s) for s in self.config_springs],
+            "point_springs": [asdict(s) for s in self.point_springs],
+            "constraints": [dict(type=type(c).__name__, **asdict(c)) for c in self.constraints],
+        }
+
+    def hash(self) -> str:
+        """SHA-256 of the canonical description: equal models hash equal."""
+        text = json.dumps(self.description(), sort_keys=True, default=float)
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    # ---------------------------------------------------------------- kernels
+    def kernels(self, backend: str = "auto"):
+        """The generated numeric kernels of this model (created, or loaded from the
+        on-disk cache, on first use). ``backend`` is ``"c"``, ``"numpy"`` or ``"auto"``
+        (C when a compiler works, else numpy); the chosen one is ``kernels().backend``."""
+        from ..symbolic.kernels import get_kernels  # local import: model/ stays below symbolic/
+
+        key = backend
+        if key not in self._kernels:
+            k = get_kernels(self, backend)
+            self._kernels[key] = k
+            self._kernels[k.backend] = k
+        return self._kernels[key]
+
+    def mass_matrix(self, q) -> np.ndarray:
+        """Mass matrix over all configurations, shape (nq, nq) (or (N, nq, nq))."""
+        q = np.asarray(q, dtype=float)
+        return self.kernels().lag2(q, np.zeros_like(q))["Ldqdq"]
+
+    def lagrangian(self, q, dq) -> float:
+        """``L = T - V`` (kinetic minus gravitational and spring potential), J."""
+        return self.kernels().lag2(np.asarray(q, float), np.asarray(dq, float))["L"]
+
+    def constraints_value(self, q) -> np.ndarray:
+        """``h(q)``, shape (nc,)."""
+        return self.kernels().con(np.asarray(q, float))["h"]
+
+    # the issue's public name; ``constraints`` is the tuple of constraint elements,
+    # so the function form lives under ``constraint_values`` and ``h``.
+    constraint_values = constraints_value
+    h = constraints_value
+
+    def __repr__(self):
+        return (f"Model({self.name!r}: {self.nd} dynamic, {self.nk} kinematic, "
+                f"{self.nu} inputs, {self.nc} constraints)")
+
+
+class ModelBuilder:
+    """Assemble a :class:`Model` step by step; every call validates its arguments.
+
+    Examples
+    --------
+    >>> b = ModelBuilder("pendulum", gravity=(0, -9.8, 0))
+    >>> b.add_frame("theta", "world", "rz", config="theta")
+    >>> b.add_frame("bob", "theta", "ty", value=-1.0)
+    >>> b.add_body("bob", "bob", mass=1.0)
+    >>> model = b.build()
+    """
+
+    def __init__(self, name: str, gravity=(0.0, 0.0, -9.81), source: str = "<builder>"):
+        self.name = str(name)
+        self.source = source
+        self.gravity = tuple(_finite(g, f"gravity[{i}]", source) for i, g in enumerate(gravity)) \
+            if len(tuple(gravity)) == 3 else self._err("gravity", "must have 3 components")
+        self._frames: list[Frame] = []
+        self._frame_names = {WORLD}
+        self._configs: list[tuple[str, str]] = []  # (name, kind) in declaration order
+        self._config_kind: dict[str, str] = {}
+        self._config_frame: dict[str, str] = {}
+        self.bodies: list[Body] = []
+        self.dampings: list[Damping] = []
+        self.force_inputs: list[ForceInput] = []
+        self.config_springs: list[ConfigSpring] = []
+        self.point_springs: list[PointSpring] = []
+        self.constraints: list = []
+        self._names: set = set()
+
+    def _err(self, key, reason):
+        raise ModelError(reason, key, self.source)
+
+    def _new_name(self, key, name):
+        """Names are unique within their kind (frames, configurations, bodies, ...)."""
+        if not isinstance(name, str) or not name:
+            self._err(key, f"a name must be a non-empty string, got {name!r}")
+        ns = key.split(".")[0] + (".config" if key.endswith(".config") else "")
+        if (ns, name) in self._names:
+            self._err(key, f"duplicate name {name!r}")
+        self._names.add((ns, name))
+
+    def _point(self, key, p) -> Point:
+        if isinstance(p, Point):
+            frame, xyz = p.frame, p.xyz
+        elif isinstance(p, str):
+            frame, xyz = p, (0.0, 0.0, 0.0)
+        else:
+            try:
+                frame, xyz = p
+            except (TypeError, ValueError):
+                self._err(key, f"a point is a frame name or (frame, [x, y, z]), got {p!r}")
+        if frame not in self._frame_names:
+            self._err(key, f"unknown frame {frame!r}")
+        xyz = self._vec3(key, xyz)
+        return Point(frame, xyz)
+
+    def _vec3(self, key, v):
+        try:
+            items = list(v)
+        except TypeError:
+            self._err(key, f"expected 3 numbers, got {v!r}")
+        if len(items) != 3:
+            self._err(key, f"expected 3 numbers, got {len(items)}")
+        return tuple(_finite(x, f"{key}[{i}]", self.source) for i, x in enumerate(items))
+
+    # ------------------------------------------------------------------ tree
+    def add_frame(self, name, parent, kind, value=0.0, config=None, kinematic=False,
+                  xyz=(0.0, 0.0, 0.0), R=None, rpy=None):
+        """Add a frame with one primitive transform.
+
+        Parameters
+        ----------
+        name, parent : str
+            Frame name (unique) and parent frame (``"world"`` or an earlier frame).
+        kind : {"tx", "ty", "tz", "rx", "ry", "rz", "const"}
+        value : float
+            Constant value of a ``t*``/``r*`` frame without ``config``.
+        config : str, optional
+            Name of a new configuration variable driving this frame.
+        kinematic : bool
+            Whether that configuration is kinematic (perfectly controlled).
+        xyz, R, rpy
+            Translation and rotation (3x3 ``R`` or URDF roll-pitch-yaw) of a
+            ``"const"`` frame: ``g = Trans(xyz) Rot(R)``.
+        """
+        key = f"frames.{name}"
+        self._new_name(key, name)
+        if parent not in self._frame_names:
+            self._err(f"{key}.parent", f"unknown parent frame {parent!r} (frames must be "
+                      "declared after their parent)")
+        if kind not in PRIMITIVES:
+            self._err(f"{key}.kind", f"unknown primitive {kind!r}; expected one of {PRIMITIVES}")
+        if kind == "const":
+            if config is not None:
+                self._err(f"{key}.config", "a 'const' frame cannot have a configuration")
+            from .elements import rpy_matrix
+            Rm = np.eye(3)
+            if R is not None and rpy is not None:
+                self._err(f"{key}", "give R or rpy, not both")
+            if rpy is not None:
+                Rm = rpy_matrix(self._vec3(f"{key}.rpy", rpy))
+            elif R is not None:
+                try:
+                    Rm = np.asarray(R, dtype=float).reshape(3, 3)
+                except (TypeError, ValueError):
+                    self._err(f"{key}.R", "expected a 3x3 matrix of numbers")
+                if not np.all(np.isfinite(Rm)) or np.abs(Rm.T @ Rm - np.eye(3)).max() > 1e-9 \
+                        or np.linalg.det(Rm) < 0:
+                    self._err(f"{key}.R", "not a rotation matrix (orthonormal, det +1)")
+            frame = Frame(name, parent, kind, xyz=self._vec3(f"{key}.xyz", xyz), R=as_tuple33(Rm))
+        else:
+            if config is not None:
+                self._new_name(f"{key}.config", config)
+                self._configs.append((config, "kinematic" if kinematic else "dynamic"))
+                self._config_kind[config] = "kinematic" if kinematic else "dynamic"
+                self._config_frame[config] = name
+            frame = Frame(name, parent, kind, value=_finite(value, f"{key}.value", self.source),
+                          config=config)
+        self._frames.append(frame)
+        self._frame_names.add(name)
+        return self
+
+    # --------------------------------------------------------------- content
+    def add_body(self, name, frame, mass, com=(0.0, 0.0, 0.0), inertia=None):
+        """Attach a rigid body: mass (kg), centre of mass (frame coords) and inertia
+        about the centre of mass (3x3, or 3 principal values, or None for a point mass)."""
+        key = f"bodies.{name}"
+        self._new_name(key, name)
+        if frame not in self._frame_names or frame == WORLD:
+            self._err(f"{key}.frame", f"unknown frame {frame!r}")
+        m = _finite(mass, f"{key}.mass", self.source, nonneg=True)
+        if inertia is None:
+            I = np.zeros((3, 3))
+        else:
+            try:
+                arr = np.asarray(inertia, dtype=float)
+            except (TypeError, ValueError):
+                self._err(f"{key}.inertia", f"expected numbers, got {inertia!r}")
+            if arr.shape == (3,):
+                arr = np.diag(arr)
+            if arr.shape != (3, 3):
+                self._err(f"{key}.inertia", f"expected 3 principal values or a 3x3 matrix, got shape {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                self._err(f"{key}.inertia", "non-finite value")
+            if np.abs(arr - arr.T).max() > 1e-12 * max(1.0, np.abs(arr).max()):
+                self._err(f"{key}.inertia", "inertia matrix must be symmetric")
+            ev = np.linalg.eigvalsh(arr)
+            tol = 1e-12 * max(1.0, ev.max())
+            if ev.min() < -tol:
+                self._err(f"{key}.inertia", f"inertia must be positive semi-definite (eigenvalues {ev})")
+            # planar models often give only the relevant moment (e.g. diag(0, 0, Izz)),
+            # which breaks the triangle inequality; the kinetic energy formula used by
+            # the generated kernels is exact for any symmetric inertia, so accept it.
+            I = arr
+        self.bodies.append(Body(name, frame, m, self._vec3(f"{key}.com", com), as_tuple33(I)))
+        return self
+
+    def _config(self, key, name, kind=None):
+        if name not in self._config_kind:
+            self._err(key, f"unknown configuration {name!r}")
+        if kind is not None and self._config_kind[name] != kind:
+            self._err(key, f"configuration {name!r} must be {kind}")
+        return name
+
+    def add_damping(self, config, coefficient):
+        """Viscous damping ``F = -c dq`` on a configuration (N s/m or N m s/rad)."""
+        self._config(f"damping.{config}", config)
+        self.dampings.append(Damping(config, _finite(coefficient, f"damping.{config}", self.source, nonneg=True)))
+        return self
+
+    def add_force_input(self, name, config):
+        """An actuated generalized force ``u`` (named input) on a dynamic configuration."""
+        self._new_name(f"inputs.{name}", name)
+        self._config(f"inputs.{name}.config", config, "dynamic")
+        self.force_inputs.append(ForceInput(name, config))
+        return self
+
+    def add_config_spring(self, name, config, stiffness, neutral=0.0):
+        """``V = k/2 (q - q0)^2`` on a configuration."""
+        key = f"springs.{name}"
+        self._new_name(key, name)
+        self._config(f"{key}.config", config)
+        self.config_springs.append(ConfigSpring(name, config,
+                                                _finite(stiffness, f"{key}.stiffness", self.source, nonneg=True),
+                                                _finite(neutral, f"{key}.neutral", self.source)))
+        return self
+
+    def add_point_spring(self, name, a, b, stiffness, neutral=0.0):
+        """``V = k/2 (|p_a - p_b| - L0)^2`` between two points (``L0 > 0`` keeps it smooth)."""
+        key = f"springs.{name}"
+        self._new_name(key, name)
+        L0 = _finite(neutral, f"{key}.neutral", self.source, nonneg=True)
+        if L0 == 0:
+            self._err(f"{key}.neutral", "a point spring needs a positive rest length "
+                      "(|p_a - p_b| is not differentiable at zero); use a distance of 0 via a constraint instead")
+        self.point_springs.append(PointSpring(name, self._point(f"{key}.a", a), self._point(f"{key}.b", b),
+                                              _finite(stiffness, f"{key}.stiffness", self.source, nonneg=True), L0))
+        return self
+
+    def add_distance_constraint(self, name, a, b, length=None, length_config=None):
+        """``|p_a - p_b|^2 = L^2``: a rod of fixed ``length`` or a string whose length is
+        the kinematic configuration ``length_config``."""
+        key = f"constraints.{name}"
+        self._new_name(key, name)
+        if (length is None) == (length_config is None):
+            self._err(key, "give exactly one of length or length_config")
+        if length_config is not None:
+            self._config(f"{key}.length_config", length_config, "kinematic")
+            c = DistanceConstraint(name, self._point(f"{key}.a", a), self._point(f"{key}.b", b),
+                                   length_config=length_config)
+        else:
+            c = DistanceConstraint(name, self._point(f"{key}.a", a), self._point(f"{key}.b", b),
+                                   length=_finite(length, f"{key}.length", self.source, nonneg=True))
+        self.constraints.append(c)
+        return self
+
+    def add_plane_constraint(self, name, point, origin, normal=(0.0, 0.0, 1.0)):
+        """Point on the plane through ``origin`` with ``normal`` (origin-frame coords)."""
+        key = f"constraints.{name}"
+        self._new_name(key, name)
+        n = np.array(self._vec3(f"{key}.normal", normal))
+        if np.linalg.norm(n) == 0:
+            self._err(f"{key}.normal", "normal must be non-zero")
+        self.constraints.append(PlaneConstraint(name, self._point(f"{key}.point", point),
+                                                self._point(f"{key}.origin", origin),
+                                                as_tuple3(n / np.linalg.norm(n))))
+        return self
+
+    def add_point_constraint(self, name, a, b, axes="xyz"):
+        """Two points coincide along the given world axes (subset of ``"xyz"``)."""
+        key = f"constraints.{name}"
+        self._new_name(key, name)
+        if not isinstance(axes, str) or not axes or any(a_ not in "xyz" for a_ in axes) \
+                or len(set(axes)) != len(axes):
+            self._err(f"{key}.axes", f"axes must be distinct letters from 'xyz', got {axes!r}")
+        self.constraints.append(PointConstraint(name, self._point(f"{key}.a", a),
+                                                self._point(f"{key}.b", b), axes))
+        return self
+
+    # ----------------------------------------------------------------- build
+    def build(self) -> Model:
+        """Validate the whole tree and return the immutable :class:`Model`."""
+        if not self._configs:
+            self._err("frames", "the model has no configuration variables")
+        # depth-first order of frames (children in declaration order)
+        children: dict[str, list[Frame]] = {}
+        for f in self._frames:
+            children.setdefault(f.parent, []).append(f)
+        ordered: list[Frame] = []
+        stack = list(reversed(children.get(WORLD, [])))
+        while stack:
+            f = stack.pop()
+            ordered.append(f)
+            stack.extend(reversed(children.get(f.name, [])))
+        configs = [Config(f.config, self._config_kind[f.config], f.name) for f in ordered if f.config]
+        # every dynamic configuration must carry inertia somewhere below it
+        model = Model(self.name, self.gravity, ordered, configs, self.bodies, self.dampings,
+                      self.force_inputs, self.config_springs, self.point_springs, self.constraints,
+                      self.source)
+        M_ok = _massive_configs(model)
+        for c in configs:
+            if c.kind == "dynamic" and c.name not in M_ok:
+                self._err(f"frames.{c.frame}.config",
+                          f"dynamic configuration {c.name!r} moves no mass (its mass matrix row is zero); "
+                          "add a body below it or make it kinematic")
+        return model
+
+
+def _massive_configs(model: Model) -> set:
+    """Names of configurations that have a body with mass or inertia below them."""
+    out = set()
+    for b in model.bodies:
+        if b.mass > 0 or np.abs(np.asarray(b.inertia)).max() > 0:
+            for i in model.path(b.frame):
+                out.add(model.configs[i].name)
+    return out
