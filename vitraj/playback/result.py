@@ -1,0 +1,228 @@
+"""Defensive loader of the optimizer's ``result.npz`` (the playback contract).
+
+Keys of ``result.npz``
+----------------------
+Required:
+
+``t`` (N+1,) float
+    Sample times, s, strictly increasing and uniformly spaced by ``dt``.
+``dt`` scalar float
+    Time step of the discrete trajectory, s.
+``q`` (N+1, nq) float
+    All configurations q_0 ... q_N (kinematic values in metres).
+``config_names`` (nq,) str
+    Names of the columns of ``q``.
+``kinematic_names`` (nK,) str
+    Subset of ``config_names``: string lengths and string-origin positions,
+    the values the stand must realize.  The discrete inputs are
+    rho_k = q^K_{k+1}, k = 0 ... N-1.
+
+Optional, all together, for closed-loop playback:
+
+``X`` (N+1, nx), ``U`` (N, nu), ``K`` (N, nu, nx), ``state_names`` (nx,),
+``input_names`` (nu,)
+    Optimized states alpha_k = X_k, inputs mu_k = U_k and feedback gains K_k.
+    Convention: the input applied during step k is
+    ``u_k = U_k + K_k @ (X_k - xhat_k)``, where ``xhat_k`` is the state
+    estimate at t_k.  Each input name must be a kinematic name: u_k is the
+    kinematic set-point rho_k to be reached at t_{k+1}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["ResultFileError", "PlaybackResult", "load_result", "save_result"]
+
+
+class ResultFileError(ValueError):
+    """``result.npz`` is unusable; the message names file, key and reason."""
+
+
+@dataclass(frozen=True)
+class PlaybackResult:
+    """The parts of an optimizer result that playback uses.
+
+    Attributes
+    ----------
+    t, dt, q, config_names, kinematic_names
+        As in the module docstring.
+    X, U, K, state_names, input_names
+        Closed-loop data, or ``None`` when absent.
+    path : pathlib.Path or None
+        Source file.
+    """
+
+    t: np.ndarray
+    dt: float
+    q: np.ndarray
+    config_names: list[str]
+    kinematic_names: list[str]
+    X: np.ndarray | None = None
+    U: np.ndarray | None = None
+    K: np.ndarray | None = None
+    state_names: list[str] | None = None
+    input_names: list[str] | None = None
+    path: Path | None = None
+
+    @property
+    def has_gains(self) -> bool:
+        """True if closed-loop data (X, U, K) are present."""
+        return self.K is not None
+
+    def kinematic(self, names: list[str] | None = None) -> np.ndarray:
+        """Kinematic trajectory q^K, shape (N+1, len(names)), metres.
+
+        Parameters
+        ----------
+        names : list of str, optional
+            Column order (default ``kinematic_names``).
+        """
+        names = self.kinematic_names if names is None else names
+        idx = [self.config_names.index(n) for n in names]
+        return self.q[:, idx]
+
+    def inputs(self, names: list[str] | None = None) -> np.ndarray:
+        """Discrete inputs rho_k = q^K_{k+1}, shape (N, nK), metres."""
+        return self.kinematic(names)[1:]
+
+
+def _names(z, fname: str, key: str, n: int | None) -> list[str]:
+    a = np.asarray(z)
+    if a.ndim != 1:
+        raise ResultFileError(f"{fname}: {key}: expected a 1-D array of names, got shape {a.shape}")
+    if a.dtype.kind not in "US":
+        raise ResultFileError(f"{fname}: {key}: expected strings, got dtype {a.dtype}")
+    names = [str(x) for x in a.tolist()]
+    if n is not None and len(names) != n:
+        raise ResultFileError(f"{fname}: {key}: expected {n} names, got {len(names)}")
+    if len(set(names)) != len(names):
+        raise ResultFileError(f"{fname}: {key}: duplicate names")
+    return names
+
+
+def _float(z, fname: str, key: str, shape: tuple) -> np.ndarray:
+    a = np.asarray(z)
+    if a.dtype.kind not in "fiu":
+        raise ResultFileError(f"{fname}: {key}: expected numbers, got dtype {a.dtype}")
+    a = a.astype(float)
+    if a.shape != shape:
+        raise ResultFileError(f"{fname}: {key}: expected shape {shape}, got {a.shape}")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ResultFileError(f"{fname}: {key}: {int(bad.sum())} non-finite value(s), "
+                              f"first at index {first}")
+    return a
+
+
+def load_result(path: str | Path) -> PlaybackResult:
+    """Load and validate ``result.npz``.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+
+    Returns
+    -------
+    PlaybackResult
+
+    Raises
+    ------
+    ResultFileError
+        Missing key, wrong shape or dtype, non-finite value, inconsistent
+        times or names; the message names the file, the key and the reason.
+    """
+    p = Path(path)
+    fname = str(p)
+    try:
+        z = np.load(p, allow_pickle=False)
+    except FileNotFoundError:
+        raise ResultFileError(f"{fname}: <file>: not found") from None
+    except Exception as e:  # noqa: BLE001 - report any unreadable file the same way
+        raise ResultFileError(f"{fname}: <file>: not a readable .npz ({e})") from None
+    with z:
+        keys = set(z.files)
+        for k in ("t", "dt", "q", "config_names", "kinematic_names"):
+            if k not in keys:
+                raise ResultFileError(f"{fname}: {k}: missing required key")
+        q_raw = np.asarray(z["q"])
+        if q_raw.ndim != 2 or q_raw.shape[0] < 2 or q_raw.shape[1] < 1:
+            raise ResultFileError(f"{fname}: q: expected shape (N+1, nq) with N >= 1, "
+                                  f"got {q_raw.shape}")
+        n1, nq = q_raw.shape
+        q = _float(q_raw, fname, "q", (n1, nq))
+        t = _float(z["t"], fname, "t", (n1,))
+        dt_a = np.asarray(z["dt"])
+        if dt_a.size != 1:
+            raise ResultFileError(f"{fname}: dt: expected a scalar, got shape {dt_a.shape}")
+        dt = float(_float(dt_a.reshape(()), fname, "dt", ()))
+        if dt <= 0:
+            raise ResultFileError(f"{fname}: dt: must be > 0, got {dt}")
+        steps = np.diff(t)
+        if np.any(steps <= 0):
+            raise ResultFileError(f"{fname}: t: not strictly increasing "
+                                  f"(first at index {int(np.argmax(steps <= 0)) + 1})")
+        if np.max(np.abs(steps - dt)) > 1e-6 * max(dt, 1e-9) + 1e-9:
+            raise ResultFileError(f"{fname}: t: spacing differs from dt={dt} "
+                                  f"(max deviation {np.max(np.abs(steps - dt)):.3g} s)")
+        cnames = _names(z["config_names"], fname, "config_names", nq)
+        knames = _names(z["kinematic_names"], fname, "kinematic_names", None)
+        if not knames:
+            raise ResultFileError(f"{fname}: kinematic_names: empty")
+        for n in knames:
+            if n not in cnames:
+                raise ResultFileError(f"{fname}: kinematic_names: {n!r} is not in config_names")
+
+        cl = ("X", "U", "K", "state_names", "input_names")
+        present = [k for k in cl if k in keys]
+        X = U = K = None
+        snames = inames = None
+        if present:
+            missing = [k for k in cl if k not in keys]
+            if missing:
+                raise ResultFileError(f"{fname}: {missing[0]}: missing (closed-loop keys "
+                                      f"must come together; present: {', '.join(present)})")
+            snames = _names(z["state_names"], fname, "state_names", None)
+            inames = _names(z["input_names"], fname, "input_names", None)
+            nx, nu = len(snames), len(inames)
+            X = _float(z["X"], fname, "X", (n1, nx))
+            U = _float(z["U"], fname, "U", (n1 - 1, nu))
+            K = _float(z["K"], fname, "K", (n1 - 1, nu, nx))
+            for n in inames:
+                if n not in knames:
+                    raise ResultFileError(f"{fname}: input_names: {n!r} is not a kinematic name "
+                                          "(inputs are kinematic set-points)")
+    return PlaybackResult(t=t, dt=dt, q=q, config_names=cnames, kinematic_names=knames,
+                          X=X, U=U, K=K, state_names=snames, input_names=inames, path=p)
+
+
+def save_result(path: str | Path, t, q, config_names, kinematic_names, **closed_loop) -> Path:
+    """Write a result file in the contract format (used by tests and tools).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+    t : (N+1,) array
+        Uniform sample times, s.
+    q : (N+1, nq) array
+    config_names, kinematic_names : sequence of str
+    **closed_loop
+        Optional ``X``, ``U``, ``K``, ``state_names``, ``input_names``.
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    t = np.asarray(t, dtype=float)
+    arrays = dict(t=t, dt=np.float64(t[1] - t[0]), q=np.asarray(q, dtype=float),
+                  config_names=np.array(list(config_names), dtype=str),
+                  kinematic_names=np.array(list(kinematic_names), dtype=str))
+    for k, v in closed_loop.items():
+        arrays[k] = np.array(list(v), dtype=str) if k.endswith("_names") else np.asarray(v, float)
+    p = Path(path)
+    np.savez(p, **arrays)
+    return p

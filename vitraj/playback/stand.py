@@ -1,0 +1,484 @@
+"""Stand description: the TOML stand file, its validation and unit conversion.
+
+A *stand* is the physical marionette rig: motorized string origins (one
+horizontal carriage per string) and winches (string length).  Each motor axis
+drives exactly one *kinematic* configuration variable of the optimizer's
+model (see :mod:`vitraj.playback.result`).
+
+Conventions (stated once, used by the whole :mod:`vitraj.playback` package)
+--------------------------------------------------------------------------
+* Units: kinematic values in **metres**, time in **seconds**, rates in
+  **hertz**, motor positions in **counts** (encoder counts, integers on the
+  wire).
+* Conversion metres -> counts for one axis::
+
+      counts_per_metre = sign * gearing * encoder_counts / (pi * pulley_diameter)
+      counts           = round(counts_per_metre * (value - offset))
+
+  ``pulley_diameter`` is the effective diameter (m) of the drum (winch) or of
+  the belt pulley (carriage): one pulley revolution moves the string end by
+  ``pi * pulley_diameter`` metres.  ``gearing`` is motor revolutions per pulley
+  revolution, ``encoder_counts`` counts per motor revolution (after
+  quadrature), ``sign`` is +1 if increasing counts increase the kinematic value
+  and -1 otherwise, and ``offset`` is the kinematic value (m) at which the
+  encoder reads 0.
+* Limits (position, velocity, acceleration) are given in kinematic units
+  (m, m/s, m/s^2) and apply to the value the axis drives.
+
+Stand-file schema
+-----------------
+All keys are required unless marked optional; unknown keys are an error (so
+a typo cannot silently drop a limit)::
+
+    [stand]
+    name = "bench-stand"            # str
+    command_rate = 100.0            # Hz, set-point rate of the real-time loop
+    baud = 921600                   # optional, serial baud rate (default 921600)
+    watchdog_timeout = 0.1          # s, firmware stops motors after this silence
+    feedback_timeout = 0.1          # optional, s without valid feedback -> fault
+                                    #   (default: watchdog_timeout)
+    max_consecutive_misses = 5      # optional, abort after k missed deadlines (5)
+    max_bad_frames = 5              # optional, abort after k consecutive
+                                    #   corrupt frames from the stand (5)
+    ramp_margin = 0.8               # optional, fraction of each limit that the
+                                    #   ramps may use, in (0, 1] (0.8)
+
+    [[axis]]                        # one table per motor, order = wire order
+    name = "winch_1"                # str, unique
+    drives = "L1"                   # kinematic variable (result kinematic_names)
+    pulley_diameter = 0.03          # m, > 0
+    gearing = 10.0                  # motor rev per pulley rev, > 0
+    encoder_counts = 4096           # counts per motor rev, integer > 0
+    sign = 1                        # +1 or -1
+    offset = 0.0                    # m, kinematic value at count 0
+    position_min = 0.2              # m
+    position_max = 0.9              # m, > position_min
+    velocity_max = 0.5              # m/s, > 0
+    acceleration_max = 4.0          # m/s^2, > 0
+    tracking_tolerance = 0.02       # m, > 0, |commanded - measured| allowed
+    home = 0.5                      # optional, m, where ramp-out parks the axis
+
+    [simulator]                     # optional, used only by the simulated stand
+    time_constant = 0.02            # s, first-order motor lag (default 0.02)
+    physics_rate = 1000.0           # Hz, firmware/physics tick (default 1000)
+    initial = { winch_1 = 0.45 }    # optional, m, power-on position per axis
+                                    #   (default: midpoint of the limits)
+
+    [[simulator.pendulum]]          # optional, toy "marionette" sensor: a
+    carriage = "carriage_1"         #   pendulum hanging from this carriage axis
+    length = "winch_1"              #   with the string length of this axis,
+    name = "theta1"                 #   reported as the measured angle `name`
+    damping = 0.2                   #   optional, 1/s (default 0.2)
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "StandFileError",
+    "Axis",
+    "PendulumSensor",
+    "SimulatorConfig",
+    "Stand",
+    "load_stand",
+    "parse_stand",
+]
+
+
+class StandFileError(ValueError):
+    """A stand file is unreadable or violates the schema.
+
+    The message always names the file, the key and the reason.
+    """
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One motor axis of the stand; see the module docstring for units."""
+
+    name: str
+    drives: str
+    pulley_diameter: float
+    gearing: float
+    encoder_counts: int
+    sign: int
+    offset: float
+    position_min: float
+    position_max: float
+    velocity_max: float
+    acceleration_max: float
+    tracking_tolerance: float
+    home: float | None = None
+
+    @property
+    def counts_per_metre(self) -> float:
+        """Signed conversion factor, counts per metre of the driven value."""
+        return (self.sign * self.gearing * self.encoder_counts
+                / (math.pi * self.pulley_diameter))
+
+
+@dataclass(frozen=True)
+class PendulumSensor:
+    """Toy pendulum sensor of the simulated stand (see module docstring)."""
+
+    carriage: str
+    length: str
+    name: str
+    damping: float = 0.2
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    """Firmware/physics parameters used only by the simulated stand."""
+
+    time_constant: float = 0.02
+    physics_rate: float = 1000.0
+    initial: dict[str, float] = field(default_factory=dict)
+    pendulums: tuple[PendulumSensor, ...] = ()
+
+
+@dataclass(frozen=True)
+class Stand:
+    """A validated stand description.
+
+    Attributes
+    ----------
+    name : str
+        Human-readable stand name.
+    command_rate : float
+        Set-point rate of the real-time loop, Hz.
+    axes : tuple of Axis
+        Motor axes in wire order (the order of values in protocol frames).
+    baud, watchdog_timeout, feedback_timeout, max_consecutive_misses,
+    max_bad_frames, ramp_margin
+        See the schema in the module docstring.
+    simulator : SimulatorConfig
+        Parameters of the simulated stand.
+    path : pathlib.Path or None
+        File the stand was loaded from (for messages).
+    """
+
+    name: str
+    command_rate: float
+    axes: tuple[Axis, ...]
+    watchdog_timeout: float
+    feedback_timeout: float
+    baud: int = 921600
+    max_consecutive_misses: int = 5
+    max_bad_frames: int = 5
+    ramp_margin: float = 0.8
+    simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
+    path: Path | None = None
+
+    # ---- vectorized per-axis quantities (wire order) ----------------------
+    @property
+    def n_axes(self) -> int:
+        """Number of axes."""
+        return len(self.axes)
+
+    @property
+    def axis_names(self) -> list[str]:
+        """Axis names in wire order."""
+        return [a.name for a in self.axes]
+
+    @property
+    def drives(self) -> list[str]:
+        """Kinematic variable names driven by the axes, in wire order."""
+        return [a.drives for a in self.axes]
+
+    def _vec(self, attr: str) -> np.ndarray:
+        return np.array([getattr(a, attr) for a in self.axes], dtype=float)
+
+    @property
+    def position_min(self) -> np.ndarray:
+        """Lower position limits, m, shape (n_axes,)."""
+        return self._vec("position_min")
+
+    @property
+    def position_max(self) -> np.ndarray:
+        """Upper position limits, m, shape (n_axes,)."""
+        return self._vec("position_max")
+
+    @property
+    def velocity_max(self) -> np.ndarray:
+        """Velocity limits, m/s, shape (n_axes,)."""
+        return self._vec("velocity_max")
+
+    @property
+    def acceleration_max(self) -> np.ndarray:
+        """Acceleration limits, m/s^2, shape (n_axes,)."""
+        return self._vec("acceleration_max")
+
+    @property
+    def tracking_tolerance(self) -> np.ndarray:
+        """Tracking-error tolerances, m, shape (n_axes,)."""
+        return self._vec("tracking_tolerance")
+
+    @property
+    def counts_per_metre(self) -> np.ndarray:
+        """Signed conversion factors, counts/m, shape (n_axes,)."""
+        return self._vec("counts_per_metre")
+
+    @property
+    def offset(self) -> np.ndarray:
+        """Kinematic values at count 0, m, shape (n_axes,)."""
+        return self._vec("offset")
+
+    def to_counts(self, values: np.ndarray) -> np.ndarray:
+        """Convert kinematic values (m) to integer motor counts.
+
+        Parameters
+        ----------
+        values : array_like, shape (..., n_axes)
+            Kinematic values in metres, wire order.
+
+        Returns
+        -------
+        numpy.ndarray of int64, same shape
+        """
+        v = np.asarray(values, dtype=float)
+        return np.rint((v - self.offset) * self.counts_per_metre).astype(np.int64)
+
+    def to_metres(self, counts: np.ndarray) -> np.ndarray:
+        """Convert motor counts to kinematic values (m); inverse of :meth:`to_counts`."""
+        c = np.asarray(counts, dtype=float)
+        return c / self.counts_per_metre + self.offset
+
+    def home_or(self, fallback: np.ndarray) -> np.ndarray:
+        """Home positions (m), using ``fallback`` for axes without ``home``."""
+        fb = np.asarray(fallback, dtype=float)
+        return np.array([a.home if a.home is not None else fb[i]
+                         for i, a in enumerate(self.axes)])
+
+
+# ---------------------------------------------------------------------------
+# Parsing and validation
+# ---------------------------------------------------------------------------
+
+_STAND_KEYS = {"name", "command_rate", "baud", "watchdog_timeout",
+               "feedback_timeout", "max_consecutive_misses", "max_bad_frames",
+               "ramp_margin"}
+_AXIS_KEYS = {"name", "drives", "pulley_diameter", "gearing", "encoder_counts",
+              "sign", "offset", "position_min", "position_max", "velocity_max",
+              "acceleration_max", "tracking_tolerance", "home"}
+_SIM_KEYS = {"time_constant", "physics_rate", "initial", "pendulum"}
+_PEND_KEYS = {"carriage", "length", "name", "damping"}
+
+
+class _Ctx:
+    def __init__(self, path: str):
+        self.path = path
+
+    def fail(self, key: str, reason: str) -> StandFileError:
+        return StandFileError(f"{self.path}: {key}: {reason}")
+
+    def table(self, data: dict, key: str, allowed: set[str]) -> None:
+        for k in data:
+            if k not in allowed:
+                raise self.fail(f"{key}.{k}" if key else k,
+                                f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+    def get(self, data: dict, table: str, key: str, kind: str, *,
+            default: Any = ..., positive: bool = False) -> Any:
+        full = f"{table}.{key}"
+        if key not in data:
+            if default is ...:
+                raise self.fail(full, "missing required key")
+            return default
+        v = data[key]
+        if kind == "str":
+            if not isinstance(v, str) or not v.strip():
+                raise self.fail(full, f"must be a non-empty string, got {v!r}")
+            return v
+        if kind == "int":
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise self.fail(full, f"must be an integer, got {v!r}")
+            if positive and v <= 0:
+                raise self.fail(full, f"must be > 0, got {v}")
+            return v
+        if kind == "float":
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise self.fail(full, f"must be a number, got {v!r}")
+            v = float(v)
+            if not math.isfinite(v):
+                raise self.fail(full, f"must be finite, got {v}")
+            if positive and v <= 0:
+                raise self.fail(full, f"must be > 0, got {v}")
+            return v
+        raise AssertionError(kind)
+
+
+def parse_stand(data: dict, path: str | Path = "<stand>") -> Stand:
+    """Validate a parsed stand-file mapping and build a :class:`Stand`.
+
+    Parameters
+    ----------
+    data : dict
+        The TOML document as returned by :func:`tomllib.load`.
+    path : str or pathlib.Path
+        File name used in error messages.
+
+    Returns
+    -------
+    Stand
+
+    Raises
+    ------
+    StandFileError
+        On any schema violation; the message names file, key and reason.
+    """
+    c = _Ctx(str(path))
+    c.table(data, "", {"stand", "axis", "simulator"})
+    if "stand" not in data or not isinstance(data["stand"], dict):
+        raise c.fail("stand", "missing [stand] table")
+    st = data["stand"]
+    c.table(st, "stand", _STAND_KEYS)
+    name = c.get(st, "stand", "name", "str")
+    rate = c.get(st, "stand", "command_rate", "float", positive=True)
+    baud = c.get(st, "stand", "baud", "int", default=921600, positive=True)
+    wd = c.get(st, "stand", "watchdog_timeout", "float", positive=True)
+    fb = c.get(st, "stand", "feedback_timeout", "float", default=wd, positive=True)
+    kmiss = c.get(st, "stand", "max_consecutive_misses", "int", default=5, positive=True)
+    kbad = c.get(st, "stand", "max_bad_frames", "int", default=5, positive=True)
+    margin = c.get(st, "stand", "ramp_margin", "float", default=0.8, positive=True)
+    if margin > 1.0:
+        raise c.fail("stand.ramp_margin", f"must be in (0, 1], got {margin}")
+    if wd < 2.0 / rate:
+        raise c.fail("stand.watchdog_timeout",
+                     f"must be at least two command periods ({2.0 / rate:g} s), got {wd}")
+
+    axes_raw = data.get("axis")
+    if not isinstance(axes_raw, list) or not axes_raw:
+        raise c.fail("axis", "missing: at least one [[axis]] table is required")
+    axes: list[Axis] = []
+    for i, a in enumerate(axes_raw):
+        t = f"axis[{i}]"
+        if not isinstance(a, dict):
+            raise c.fail(t, "must be a table")
+        c.table(a, t, _AXIS_KEYS)
+        sign = c.get(a, t, "sign", "int")
+        if sign not in (1, -1):
+            raise c.fail(f"{t}.sign", f"must be +1 or -1, got {sign}")
+        ax = Axis(
+            name=c.get(a, t, "name", "str"),
+            drives=c.get(a, t, "drives", "str"),
+            pulley_diameter=c.get(a, t, "pulley_diameter", "float", positive=True),
+            gearing=c.get(a, t, "gearing", "float", positive=True),
+            encoder_counts=c.get(a, t, "encoder_counts", "int", positive=True),
+            sign=sign,
+            offset=c.get(a, t, "offset", "float"),
+            position_min=c.get(a, t, "position_min", "float"),
+            position_max=c.get(a, t, "position_max", "float"),
+            velocity_max=c.get(a, t, "velocity_max", "float", positive=True),
+            acceleration_max=c.get(a, t, "acceleration_max", "float", positive=True),
+            tracking_tolerance=c.get(a, t, "tracking_tolerance", "float", positive=True),
+            home=c.get(a, t, "home", "float", default=None),
+        )
+        if ax.position_max <= ax.position_min:
+            raise c.fail(f"{t}.position_max",
+                         f"must be > position_min ({ax.position_min}), got {ax.position_max}")
+        if ax.home is not None and not ax.position_min <= ax.home <= ax.position_max:
+            raise c.fail(f"{t}.home", f"{ax.home} outside [position_min, position_max]")
+        # counts must fit the 32-bit signed wire field over the whole range
+        for lim in (ax.position_min, ax.position_max):
+            if abs((lim - ax.offset) * ax.counts_per_metre) >= 2**31 - 1:
+                raise c.fail(t, "position range does not fit 32-bit counts")
+        axes.append(ax)
+    for key in ("name", "drives"):
+        seen: dict[str, int] = {}
+        for i, ax in enumerate(axes):
+            v = getattr(ax, key)
+            if v in seen:
+                raise c.fail(f"axis[{i}].{key}",
+                             f"duplicate value {v!r} (also axis[{seen[v]}])")
+            seen[v] = i
+
+    sim = SimulatorConfig()
+    if "simulator" in data:
+        s = data["simulator"]
+        if not isinstance(s, dict):
+            raise c.fail("simulator", "must be a table")
+        c.table(s, "simulator", _SIM_KEYS)
+        names = {ax.name for ax in axes}
+        initial = s.get("initial", {})
+        if not isinstance(initial, dict):
+            raise c.fail("simulator.initial", "must be a table {axis = metres}")
+        init: dict[str, float] = {}
+        by_name = {ax.name: ax for ax in axes}
+        for k in initial:
+            if k not in names:
+                raise c.fail(f"simulator.initial.{k}", "no axis of that name")
+            v = c.get(initial, "simulator.initial", k, "float")
+            ax = by_name[k]
+            if not ax.position_min <= v <= ax.position_max:
+                raise c.fail(f"simulator.initial.{k}",
+                             f"{v} outside [{ax.position_min}, {ax.position_max}]")
+            init[k] = v
+        pends = []
+        praw = s.get("pendulum", [])
+        if not isinstance(praw, list):
+            raise c.fail("simulator.pendulum", "must be an array of tables [[simulator.pendulum]]")
+        for j, p in enumerate(praw):
+            t = f"simulator.pendulum[{j}]"
+            if not isinstance(p, dict):
+                raise c.fail(t, "must be a table")
+            c.table(p, t, _PEND_KEYS)
+            ps = PendulumSensor(carriage=c.get(p, t, "carriage", "str"),
+                                length=c.get(p, t, "length", "str"),
+                                name=c.get(p, t, "name", "str"),
+                                damping=c.get(p, t, "damping", "float", default=0.2))
+            for key in ("carriage", "length"):
+                if getattr(ps, key) not in names:
+                    raise c.fail(f"{t}.{key}", f"no axis named {getattr(ps, key)!r}")
+            lax = by_name[ps.length]
+            if lax.position_min <= 0:
+                raise c.fail(f"{t}.length",
+                             f"axis {lax.name!r} must have position_min > 0 to be a length")
+            pends.append(ps)
+        sim = SimulatorConfig(
+            time_constant=c.get(s, "simulator", "time_constant", "float",
+                                default=0.02, positive=True),
+            physics_rate=c.get(s, "simulator", "physics_rate", "float",
+                               default=1000.0, positive=True),
+            initial=init, pendulums=tuple(pends))
+
+    return Stand(name=name, command_rate=rate, axes=tuple(axes),
+                 watchdog_timeout=wd, feedback_timeout=fb, baud=baud,
+                 max_consecutive_misses=kmiss, max_bad_frames=kbad,
+                 ramp_margin=margin, simulator=sim,
+                 path=Path(path) if not str(path).startswith("<") else None)
+
+
+def load_stand(path: str | Path) -> Stand:
+    """Read and validate a stand file.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        TOML stand file (schema in the module docstring).
+
+    Returns
+    -------
+    Stand
+
+    Raises
+    ------
+    StandFileError
+        If the file is missing, is not valid TOML, or violates the schema.
+    """
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise StandFileError(f"{p}: <file>: not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise StandFileError(f"{p}: <toml>: invalid TOML ({e})") from None
+    return parse_stand(data, p)

@@ -1,0 +1,175 @@
+"""Host side of the stand protocol over a serial port (pyserial).
+
+:class:`StandLink` owns the port: it encodes host messages
+(:mod:`vitraj.playback.protocol`), reads without blocking, decodes replies and
+keeps link-health counters (consecutive bad frames, time of the last valid
+frame).  Every I/O failure of the port (device unplugged, pty closed, write
+stalled) is raised as :class:`TransportError`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import serial
+
+from . import protocol as P
+
+__all__ = ["TransportError", "StandLink"]
+
+
+class TransportError(RuntimeError):
+    """The serial port failed (I/O error, disappeared, write timeout)."""
+
+
+class StandLink:
+    """Message-level connection to a stand over a serial port.
+
+    Parameters
+    ----------
+    port : str
+        Device path (e.g. ``/dev/ttyUSB0`` or a pty slave ``/dev/pts/N``).
+    baud : int
+        Baud rate (ignored by ptys).
+    write_timeout : float
+        Seconds a write may block before it is a :class:`TransportError`.
+
+    Attributes
+    ----------
+    last_rx : float
+        ``time.monotonic()`` of the last valid frame (``-inf`` if none).
+    consecutive_bad : int
+        Bad frames received since the last valid one.
+    bad_frames, frames_rx, bytes_tx : int
+        Totals.
+    """
+
+    def __init__(self, port: str, baud: int = 921600, write_timeout: float = 0.05):
+        try:
+            self._ser = serial.Serial(port, baudrate=baud, timeout=0,
+                                      write_timeout=write_timeout)
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise TransportError(f"cannot open {port}: {e}") from None
+        self.port = port
+        self._parser = P.FrameParser()
+        self._seq = 0
+        self.last_rx = float("-inf")
+        self.consecutive_bad = 0
+        self.bad_frames = 0
+        self.frames_rx = 0
+        self.bytes_tx = 0
+        self.last_bad: P.BadFrame | None = None
+        try:
+            self._ser.reset_input_buffer()
+        except (serial.SerialException, OSError):
+            pass
+
+    # ---- sending ---------------------------------------------------------
+    def _next_seq(self) -> int:
+        s = self._seq
+        self._seq = (self._seq + 1) & 0xFFFF
+        return s
+
+    def write(self, frame: bytes) -> None:
+        """Write raw frame bytes; raise :class:`TransportError` on failure."""
+        try:
+            n = self._ser.write(frame)
+        except (serial.SerialException, OSError) as e:
+            raise TransportError(f"{self.port}: write failed: {e}") from None
+        self.bytes_tx += n or 0
+
+    def send(self, kind: str, *fields) -> int:
+        """Send one host message; return its sequence number."""
+        seq = self._next_seq()
+        self.write(P.encode(seq, kind, *fields))
+        return seq
+
+    def send_setpoint(self, tick: int, counts) -> int:
+        """Send the set-point of ``tick`` (integer counts, wire order)."""
+        seq = self._next_seq()
+        self.write(P.encode_setpoint(seq, tick, counts))
+        return seq
+
+    # ---- receiving -------------------------------------------------------
+    def poll(self) -> list[P.Frame]:
+        """Read what has arrived, without blocking; return the valid frames.
+
+        Bad frames update ``consecutive_bad``/``bad_frames`` and are dropped.
+        """
+        try:
+            n = self._ser.in_waiting
+            data = self._ser.read(n if n > 0 else 1)
+        except (serial.SerialException, OSError) as e:
+            raise TransportError(f"{self.port}: read failed: {e}") from None
+        if not data:
+            return []
+        now = time.monotonic()
+        good = []
+        for fr in self._parser.feed(data):
+            if isinstance(fr, P.BadFrame):
+                self.consecutive_bad += 1
+                self.bad_frames += 1
+                self.last_bad = fr
+            else:
+                self.consecutive_bad = 0
+                self.frames_rx += 1
+                self.last_rx = now
+                good.append(fr)
+        return good
+
+    @property
+    def garbage_bytes(self) -> int:
+        """Bytes received outside any frame."""
+        return self._parser.garbage_bytes
+
+    def request(self, kind: str, *fields, timeout: float = 0.5,
+                on_frame=None) -> P.Frame:
+        """Send a message and wait for its reply.
+
+        ``A``/``N`` replies are matched by the echoed sequence number; for
+        ``Q`` and ``H`` the reply is the next ``F`` frame.
+
+        Parameters
+        ----------
+        kind : str
+            Message type.
+        *fields
+            Message fields.
+        timeout : float
+            Seconds to wait.
+        on_frame : callable, optional
+            Called with every other valid frame received while waiting.
+
+        Returns
+        -------
+        Frame
+            The reply (``A``, ``N`` or ``F``).
+
+        Raises
+        ------
+        TimeoutError
+            No reply within ``timeout``.
+        TransportError
+            Port failure.
+        """
+        seq = self.send(kind, *fields)
+        deadline = time.monotonic() + timeout
+        want_f = kind in ("Q", "H")
+        while True:
+            for fr in self.poll():
+                if want_f and fr.kind == "F":
+                    return fr
+                if not want_f and fr.kind in ("A", "N") and fr.fields and fr.fields[0] == str(seq):
+                    return fr
+                if on_frame is not None:
+                    on_frame(fr)
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{self.port}: no reply to {kind!r} within {timeout:g} s")
+            time.sleep(0.001)
+
+    def close(self) -> None:
+        """Close the port (never raises)."""
+        try:
+            self._ser.close()
+        except Exception:  # noqa: BLE001 - closing a dead port must not raise
+            pass
