@@ -1,0 +1,106 @@
+"""Internal helpers: read a TOML file and check its values with key-path errors."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+from .errors import AnimationFileError
+
+_MISSING = object()
+
+
+def read_toml_file(path) -> dict:
+    """Parse a TOML file; syntax errors become AnimationFileError with the line."""
+    path = Path(path)
+    with open(path, "rb") as fh:
+        raw = fh.read()
+    return parse_toml_text(raw.decode("utf-8", errors="strict"), str(path))
+
+
+def parse_toml_text(text: str, source: str | None) -> dict:
+    """Parse TOML text; syntax errors become AnimationFileError with the line."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        m = re.search(r"line (\d+)", msg)
+        line = int(m.group(1)) if m else None
+        raise AnimationFileError(source, f"invalid TOML: {msg}", line=line) from None
+
+
+def describe(value) -> str:
+    """Short description of a value for error messages."""
+    r = repr(value)
+    return r if len(r) <= 40 else r[:37] + "..."
+
+
+class Checker:
+    """Typed access to TOML tables that reports file and key path on error."""
+
+    def __init__(self, source: str | None):
+        self.source = source
+
+    def error(self, key: str | None, reason: str) -> AnimationFileError:
+        return AnimationFileError(self.source, reason, key=key)
+
+    def table(self, value, key: str) -> dict:
+        if not isinstance(value, dict):
+            raise self.error(key, f"expected a table, got {describe(value)}")
+        return value
+
+    def known_keys(self, table: dict, allowed, key: str) -> None:
+        for k in table:
+            if k not in allowed:
+                where = f"{key}.{k}" if key else k
+                raise self.error(where, "unknown key (expected one of: "
+                                 + ", ".join(sorted(allowed)) + ")")
+
+    def number(self, table: dict, name: str, key: str, default=_MISSING, *,
+               nonneg: bool = False, nonzero: bool = False) -> float:
+        where = f"{key}.{name}" if key else name
+        if name not in table:
+            if default is _MISSING:
+                raise self.error(where, "missing required value")
+            return default
+        return self.as_number(table[name], where, nonneg=nonneg, nonzero=nonzero)
+
+    def as_number(self, value, where: str, *, nonneg: bool = False,
+                  nonzero: bool = False) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(where, f"expected a number, got {describe(value)}")
+        x = float(value)
+        if not math.isfinite(x):
+            raise self.error(where, f"expected a finite number, got {describe(value)}")
+        if nonneg and x < 0:
+            raise self.error(where, f"must be >= 0, got {describe(value)}")
+        if nonzero and x == 0:
+            raise self.error(where, "must be non-zero")
+        return x
+
+    def string(self, table: dict, name: str, key: str, default=_MISSING,
+               choices=None) -> str:
+        where = f"{key}.{name}" if key else name
+        if name not in table:
+            if default is _MISSING:
+                raise self.error(where, "missing required value")
+            return default
+        value = table[name]
+        if not isinstance(value, str):
+            raise self.error(where, f"expected a string, got {describe(value)}")
+        if choices is not None and value not in choices:
+            raise self.error(where, f"{describe(value)} is not one of: " + ", ".join(choices))
+        return value
+
+    def array(self, table: dict, name: str, key: str) -> list:
+        where = f"{key}.{name}" if key else name
+        value = table[name]
+        if not isinstance(value, list):
+            raise self.error(where, f"expected an array, got {describe(value)}")
+        return value

@@ -1,0 +1,44 @@
+"""The error raised for malformed animation, motion-capture and mapping input."""
+
+from __future__ import annotations
+
+__all__ = ["AnimationFileError"]
+
+
+class AnimationFileError(ValueError):
+    """A malformed animation, BVH or mapping file (or equivalent in-memory data).
+
+    The message always starts with the file and, when known, the line number
+    (BVH, TOML syntax errors) or the dotted key (TOML content errors), then the
+    reason, e.g. ``walk.bvh:12: unknown channel 'Xrot'`` or
+    ``arm.map.toml: map[1].weight: expected a number, got 'heavy'``.
+
+    Parameters
+    ----------
+    path : str or os.PathLike or None
+        The file the data came from; ``None`` for data built in code
+        (reported as ``<string>``).
+    reason : str
+        What is wrong, in plain words.
+    line : int, optional
+        1-based line number.
+    key : str, optional
+        Dotted key path of the offending TOML value, e.g. ``channels.elbow.keys[2].time``.
+
+    Attributes
+    ----------
+    path, reason, line, key
+        As given.
+    """
+
+    def __init__(self, path, reason: str, *, line: int | None = None, key: str | None = None):
+        self.path = "<string>" if path is None else str(path)
+        self.reason = reason
+        self.line = line
+        self.key = key
+        where = self.path
+        if line is not None:
+            where += f":{line}"
+        if key:
+            where += f": {key}"
+        super().__init__(f"{where}: {reason}")

@@ -1,0 +1,295 @@
+"""Sampled animations and resampling of any animation onto the optimizer's time grid.
+
+An *animation* here is anything with ``channel_names`` (sequence of str),
+``start_time`` and ``end_time`` (float, seconds) and
+``evaluate(t, derivative=0)`` returning an array of shape
+``np.shape(t) + (n_channels,)`` (see :class:`Animation`). Both
+:class:`~vitraj.animation.keyframes.KeyframeAnimation` and
+:class:`SampledAnimation` (what a BVH clip becomes) qualify.
+
+Time scale: ``time_scale`` stretches the animation's time axis. Output time
+``tau`` in ``[0, T]`` reads the animation at ``start + tau / time_scale``, so
+``time_scale = 2`` plays it twice as slowly (and halves velocities, quarters
+accelerations); ``time_scale = 0.5`` plays it twice as fast.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+__all__ = ["Animation", "SampledAnimation", "ResampledAnimation", "resample", "time_grid"]
+
+
+@runtime_checkable
+class Animation(Protocol):
+    """What resampling and mapping need from an animation."""
+
+    channel_names: Sequence[str]
+
+    @property
+    def start_time(self) -> float: ...
+
+    @property
+    def end_time(self) -> float: ...
+
+    def evaluate(self, t, derivative: int = 0) -> np.ndarray: ...
+
+
+class SampledAnimation:
+    """Channels given as samples at known times, interpolated between them.
+
+    Parameters
+    ----------
+    times : array_like, shape (n,)
+        Strictly increasing sample times [s].
+    values : array_like, shape (n, n_channels)
+        Samples.
+    channel_names : sequence of str
+        One name per column.
+    interpolation : {"cubic", "pchip", "linear"}
+        ``"cubic"``: not-a-knot cubic spline (C2); ``"pchip"``: shape-preserving
+        piecewise cubic Hermite (C1, no overshoot); ``"linear"``: piecewise linear
+        (its derivative is piecewise constant, its second derivative zero).
+        With fewer than 3 samples the spline methods fall back to linear.
+    name : str
+        Informative.
+
+    Notes
+    -----
+    Outside ``[times[0], times[-1]]`` values are held constant and derivatives
+    are zero, as for keyframe channels.
+    """
+
+    INTERPOLATIONS = ("cubic", "pchip", "linear")
+
+    def __init__(self, times, values, channel_names: Sequence[str], *,
+                 interpolation: str = "cubic", name: str = ""):
+        times = np.asarray(times, dtype=float)
+        values = np.asarray(values, dtype=float)
+        if values.ndim == 1:
+            values = values[:, None]
+        if times.ndim != 1 or len(times) < 1:
+            raise ValueError("times must be a non-empty 1-D array")
+        if values.shape != (len(times), len(channel_names)):
+            raise ValueError(f"values must have shape ({len(times)}, {len(channel_names)}), "
+                             f"got {values.shape}")
+        if np.any(np.diff(times) <= 0):
+            raise ValueError("times must be strictly increasing")
+        if not (np.all(np.isfinite(times)) and np.all(np.isfinite(values))):
+            raise ValueError("times and values must be finite")
+        if interpolation not in self.INTERPOLATIONS:
+            raise ValueError(f"interpolation must be one of {self.INTERPOLATIONS}, "
+                             f"got {interpolation!r}")
+        if len(set(channel_names)) != len(channel_names):
+            raise ValueError("channel names must be unique")
+        self.times = times
+        self.values = values
+        self.channel_names = tuple(channel_names)
+        self.interpolation = interpolation
+        self.name = name
+        self._spline = None
+        if len(times) >= 3 and interpolation != "linear":
+            from scipy.interpolate import CubicSpline, PchipInterpolator
+            if interpolation == "cubic":
+                self._spline = CubicSpline(times, values, axis=0)
+            else:
+                self._spline = PchipInterpolator(times, values, axis=0)
+
+    @property
+    def start_time(self) -> float:
+        """First sample time [s]."""
+        return float(self.times[0])
+
+    @property
+    def end_time(self) -> float:
+        """Last sample time [s]."""
+        return float(self.times[-1])
+
+    @property
+    def duration(self) -> float:
+        """``end_time - start_time`` [s]."""
+        return self.end_time - self.start_time
+
+    def __repr__(self):
+        return (f"SampledAnimation({self.name!r}, {len(self.times)} samples, "
+                f"{len(self.channel_names)} channels, {self.interpolation})")
+
+    def evaluate(self, t, derivative: int = 0, channels: Sequence[str] | None = None) -> np.ndarray:
+        """Evaluate channels (or their time derivatives) at times ``t``.
+
+        Parameters
+        ----------
+        t : float or array_like
+            Times [s].
+        derivative : {0, 1, 2}
+            Value, first or second time derivative.
+        channels : sequence of str, optional
+            Subset of channel names (default all).
+
+        Returns
+        -------
+        ndarray, shape ``np.shape(t) + (n_channels,)``
+        """
+        if derivative not in (0, 1, 2):
+            raise ValueError(f"derivative must be 0, 1 or 2, got {derivative!r}")
+        t = np.asarray(t, dtype=float)
+        tf = t.ravel()
+        nc = len(self.channel_names)
+        out = np.zeros((tf.size, nc))
+        t0, t1 = self.times[0], self.times[-1]
+        below, above = tf < t0, tf > t1
+        inside = ~(below | above)
+        if derivative == 0:
+            out[below] = self.values[0]
+            out[above] = self.values[-1]
+        ti = tf[inside]
+        if len(self.times) == 1:
+            if derivative == 0:
+                out[inside] = self.values[0]
+        elif self._spline is not None:
+            out[inside] = self._spline(ti, derivative) if derivative else self._spline(ti)
+        else:
+            k = np.clip(np.searchsorted(self.times, ti, side="right") - 1, 0, len(self.times) - 2)
+            ta, tb = self.times[k], self.times[k + 1]
+            slope = (self.values[k + 1] - self.values[k]) / (tb - ta)[:, None]
+            if derivative == 0:
+                out[inside] = self.values[k] + (ti - ta)[:, None] * slope
+            elif derivative == 1:
+                out[inside] = slope
+        out = out.reshape(t.shape + (nc,))
+        if channels is not None:
+            idx = [self.channel_names.index(c) for c in channels]
+            out = out[..., idx]
+        return out
+
+
+@dataclass(frozen=True)
+class ResampledAnimation:
+    """An animation sampled on a uniform grid ``t_k = k dt``, ``k = 0..N``.
+
+    Attributes
+    ----------
+    t : ndarray, shape (N+1,)
+        Output times [s], starting at 0.
+    values : ndarray, shape (N+1, n_channels)
+        Channel values.
+    rates : ndarray, shape (N+1, n_channels)
+        First derivatives with respect to output time.
+    accelerations : ndarray, shape (N+1, n_channels)
+        Second derivatives with respect to output time.
+    channel_names : tuple of str
+    dt : float
+        Grid step [s].
+    time_scale : float
+        Stretch factor used (see the module docstring).
+    source_times : ndarray, shape (N+1,)
+        The animation times that were read.
+    """
+
+    t: np.ndarray
+    values: np.ndarray
+    rates: np.ndarray
+    accelerations: np.ndarray
+    channel_names: tuple
+    dt: float
+    time_scale: float
+    source_times: np.ndarray
+
+    @property
+    def N(self) -> int:
+        """Number of steps (``len(t) - 1``)."""
+        return len(self.t) - 1
+
+    def column(self, name: str) -> np.ndarray:
+        """Values of one channel, shape (N+1,)."""
+        return self.values[:, self.channel_names.index(name)]
+
+
+def time_grid(dt: float, duration: float) -> np.ndarray:
+    """Uniform grid ``k dt``, ``k = 0..N`` with ``N dt = duration``.
+
+    Parameters
+    ----------
+    dt : float
+        Step [s], > 0.
+    duration : float
+        ``T`` [s], >= 0; must be a whole number of steps (relative tolerance 1e-9).
+
+    Returns
+    -------
+    ndarray, shape (N+1,)
+
+    Raises
+    ------
+    ValueError
+        If ``duration`` is not a multiple of ``dt``.
+    """
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive number, got {dt!r}")
+    if not (np.isfinite(duration) and duration >= 0):
+        raise ValueError(f"duration must be a non-negative number, got {duration!r}")
+    n = int(round(duration / dt))
+    if abs(n * dt - duration) > 1e-9 * max(1.0, duration):
+        raise ValueError(f"duration {duration:g} s is not a whole number of steps of "
+                         f"dt = {dt:g} s (nearest: {n * dt:g} s)")
+    return np.arange(n + 1) * dt
+
+
+def resample(animation: Animation, dt: float, duration: float | None = None, *,
+             time_scale: float = 1.0, start: float | None = None,
+             channels: Sequence[str] | None = None) -> ResampledAnimation:
+    """Sample an animation on the optimizer's grid over ``[0, T]``.
+
+    Parameters
+    ----------
+    animation : Animation
+        Keyframe, sampled (BVH) or any object following :class:`Animation`.
+    dt : float
+        Output step [s].
+    duration : float, optional
+        Output length ``T`` [s], a whole number of steps. Default: the
+        animation's remaining length times ``time_scale``, rounded *down* to a
+        whole number of steps (times past the animation's end hold its last value).
+    time_scale : float
+        > 0; output time ``tau`` reads the animation at ``start + tau / time_scale``
+        (``2`` = twice as slow).
+    start : float, optional
+        Animation time read at ``tau = 0`` (default ``animation.start_time``).
+    channels : sequence of str, optional
+        Channels to sample (default all).
+
+    Returns
+    -------
+    ResampledAnimation
+        Values and analytic first and second derivatives with respect to the
+        output time (chain rule: ``d/dtau = (1/time_scale) d/dt``).
+    """
+    if not (np.isfinite(time_scale) and time_scale > 0):
+        raise ValueError(f"time_scale must be a positive number, got {time_scale!r}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive number, got {dt!r}")
+    names = tuple(animation.channel_names) if channels is None else tuple(channels)
+    missing = [c for c in names if c not in animation.channel_names]
+    if missing:
+        raise KeyError(f"animation has no channel(s) {missing}; it has "
+                       f"{list(animation.channel_names)}")
+    t_start = animation.start_time if start is None else float(start)
+    if duration is None:
+        length = max(animation.end_time - t_start, 0.0) * time_scale
+        n = int(np.floor(length / dt + 1e-6))
+        tau = np.arange(n + 1) * dt
+    else:
+        tau = time_grid(dt, duration)
+    src = t_start + tau / time_scale
+    idx = [list(animation.channel_names).index(c) for c in names]
+
+    def ev(d):
+        a = np.asarray(animation.evaluate(src, d), dtype=float)
+        return a[:, idx] * (1.0 / time_scale) ** d
+
+    return ResampledAnimation(t=tau, values=ev(0), rates=ev(1), accelerations=ev(2),
+                              channel_names=names, dt=float(dt), time_scale=float(time_scale),
+                              source_times=src)
