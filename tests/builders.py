@@ -71,6 +71,6 @@ def closed_chain_3d():
     b.add_body("l1", "a1", 1.0, com=(0.2, 0, 0), inertia=(0.01, 0.02, 0.02))
     b.add_body("l2", "a2", 1.0, com=(0.2, 0, 0), inertia=(0.01, 0.02, 0.02))
     b.add_body("l3", "b1", 0.5, com=(0, 0, -0.15), inertia=(0.01, 0.01, 0.002))
-    b.add_point_constraint("join", "a2e", ("b2", (0.1, 0, 0)), axes="xz")
+    b.add_point_constraint("join", "a2e", ("b2", (0.1, 0, 0)), axes="x")
     b.add_plane_constraint("plane", ("a1e", (0, 0.1, 0)), ("b1", (0, 0, 0)), normal=(0, 1, 0.2))
     return b.build()

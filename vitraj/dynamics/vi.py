@@ -141,12 +141,13 @@ class MidpointVI:
         q2[self.K] = rho1
         lam = np.array(lam_guess, dtype=float)
         nd = self.model.nd
+        tiny_step = False
         for it in range(self.max_iter + 1):
             R, J, lg = self.residual(q1, p1, u1, q2, lam)
             res = np.abs(R).max() if R.size else 0.0
             if not np.isfinite(res):
                 raise ConvergenceError(k, res, it, STATUS[3])
-            if res <= self.tol:
+            if res <= self.tol or tiny_step:  # converged, or at the round-off floor
                 p2 = 0.5 * self.dt * lg["Lq"][self.D] + lg["Ldq"][self.D]
                 return q2, p2, lam
             if it == self.max_iter:
@@ -157,6 +158,8 @@ class MidpointVI:
                 raise ConvergenceError(k, res, it, STATUS[2]) from None
             q2[self.D] += delta[:nd]
             lam = lam + delta[nd:]
+            tiny_step = (np.abs(delta[:nd]).max(initial=0.0) <= 8 * np.finfo(float).eps
+                         * (1 + np.abs(q2[self.D]).max()) and res <= 1e3 * self.tol)
         raise AssertionError("unreachable")
 
     def step(self, q1, p1, u1=None, rho1=None, q2_guess=None, lam_guess=None):

@@ -39,7 +39,7 @@ import numpy as np
 
 from . import codegen, derive
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "3"
 _RUNTIME = Path(__file__).with_name("vi_runtime.c")
 
 

@@ -69,7 +69,7 @@ int vt_step(double dt, const double *q1, const double *p1, const double *u1, con
     for (int k = 0; k < NK; ++k) q2[KIN[k]] = rho[k];
     if (NC > 0) con1(q1, c1);
     const double *Dh1 = c1 + OFF_Dh;
-    int it = 0;
+    int it = 0, tiny_step = 0;
     for (;; ++it) {
         for (int i = 0; i < NQ; ++i) { qm[i] = 0.5 * (q1[i] + q2[i]); v[i] = (q2[i] - q1[i]) / dt; }
         lag2(qm, v, lag);
@@ -88,7 +88,8 @@ int vt_step(double dt, const double *q1, const double *p1, const double *u1, con
             if (!(a == a) || isinf(a)) { res = a; *res_out = res; *iter_out = it; return VT_NONFINITE; }
             if (a > res) res = a;
         }
-        if (res <= tol) break;
+        /* converged, or the last Newton step was at round-off level (residual floor) */
+        if (res <= tol || tiny_step) break;
         if (it >= max_iter) { *res_out = res; *iter_out = it; return VT_MAXITER; }
         for (int r = 0; r < ND; ++r) {
             int i = DYN[r];
@@ -107,8 +108,14 @@ int vt_step(double dt, const double *q1, const double *p1, const double *u1, con
         }
         for (int r = 0; r < NSYS; ++r) R[r] = -R[r];
         if (vt_lu_solve(NSYS, J, R) != 0) { *res_out = res; *iter_out = it; return VT_SINGULAR; }
-        for (int r = 0; r < ND; ++r) q2[DYN[r]] += R[r];
+        double dmax = 0.0, qmax = 0.0;
+        for (int r = 0; r < ND; ++r) {
+            q2[DYN[r]] += R[r];
+            if (fabs(R[r]) > dmax) dmax = fabs(R[r]);
+            if (fabs(q2[DYN[r]]) > qmax) qmax = fabs(q2[DYN[r]]);
+        }
         for (int c = 0; c < NC; ++c) lam[c] += R[ND + c];
+        tiny_step = dmax <= 8.0 * 2.220446049250313e-16 * (1.0 + qmax) && res <= 1e3 * tol;
     }
     for (int r = 0; r < ND; ++r) {
         int i = DYN[r];
@@ -140,6 +147,46 @@ int vt_simulate(double dt, long steps, double *q, double *p, const double *rho, 
             info[0] = (double)k; info[1] = (double)iters; info[2] = res;
             return st;
         }
+    }
+    info[0] = (double)steps; info[1] = (double)iters; info[2] = res;
+    return VT_OK;
+}
+
+/* Projection (PRONTO): X_0 = alpha_0, U_k = mu_k + K_k (alpha_k - X_k), X_{k+1} = f(X_k, U_k).
+ * State X = (q [NQ], p [ND], v [NK]); input U = (u [NU], rho [NK]).
+ * alpha: (steps+1, NX); mu: (steps, NUU); K: (steps, NUU, NX) row-major.
+ * Outputs X: (steps+1, NX), U: (steps, NUU), lam: (steps, NC1). */
+#define NX (NQ + ND + NK)
+#define NUU (NU + NK)
+int vt_project(double dt, long steps, const double *alpha, const double *mu, const double *K,
+               double *X, double *U, double *lam, double tol, int max_iter, double *info)
+{
+    double res = 0.0, e[NX + 1];
+    int iters = 0;
+    for (int i = 0; i < NX; ++i) X[i] = alpha[i];
+    for (int c = 0; c < NC; ++c) lam[c] = 0.0;
+    for (long k = 0; k < steps; ++k) {
+        const double *xk = X + k * NX, *ak = alpha + k * NX, *Kk = K + k * NUU * NX;
+        double *uk = U + k * NUU, *x2 = X + (k + 1) * NX;
+        for (int i = 0; i < NX; ++i) e[i] = ak[i] - xk[i];
+        for (int r = 0; r < NUU; ++r) {
+            double s = mu[k * NUU + r];
+            for (int i = 0; i < NX; ++i) s += Kk[r * NX + i] * e[i];
+            uk[r] = s;
+        }
+        /* initial guess: constant-velocity extrapolation */
+        if (k > 0) {
+            for (int i = 0; i < NQ; ++i) x2[i] = 2.0 * xk[i] - xk[i - NX];
+            for (int c = 0; c < NC; ++c) lam[k * NC1 + c] = lam[(k - 1) * NC1 + c];
+        } else {
+            for (int i = 0; i < NQ; ++i) x2[i] = xk[i];
+        }
+        int st = vt_step(dt, xk, xk + NQ, uk, uk + NU, x2, x2 + NQ, lam + k * NC1, tol, max_iter, &res, &iters);
+        if (st != VT_OK) {
+            info[0] = (double)k; info[1] = (double)iters; info[2] = res;
+            return st;
+        }
+        for (int j = 0; j < NK; ++j) x2[NQ + ND + j] = (uk[NU + j] - xk[KIN[j]]) / dt;
     }
     info[0] = (double)steps; info[1] = (double)iters; info[2] = res;
     return VT_OK;

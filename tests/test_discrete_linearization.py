@@ -1,0 +1,61 @@
+"""Exact A_k, B_k of the midpoint VI against central finite differences of f."""
+
+import numpy as np
+import pytest
+
+from tests import builders
+from vitraj.dynamics.discrete import DiscreteSystem
+from vitraj.dynamics.vi import MidpointVI, project_configuration
+
+MODELS = {
+    "pendulum": (builders.pendulum, None),
+    "spatial_chain": (builders.spatial_chain, None),
+    "string_arm": (builders.string_arm, np.array([0.9, 0.6, 0.1, 2.0])),
+    "closed3d": (builders.closed_chain_3d, np.array([0.1, 0.2, 0.3, 0.1])),
+}
+
+
+def _reference(name, steps=6):
+    make, q0 = MODELS[name]
+    model = make()
+    rng = np.random.default_rng(3)
+    if q0 is None:
+        q0 = rng.uniform(-0.5, 0.5, model.nq)
+    q0 = project_configuration(model, q0)
+    vi = MidpointVI(model, 0.01, tol=1e-13)
+    sysd = DiscreteSystem(vi)
+    dq0 = np.zeros(model.nq)
+    dq0[model.kinematic_indices] = rng.uniform(-0.2, 0.2, model.nk)
+    rho = q0[model.kinematic_indices] + np.cumsum(np.tile(dq0[model.kinematic_indices] * 0.01, (steps, 1)), axis=0)
+    u = rng.uniform(-1, 1, (steps, model.nu))
+    traj = sysd.from_trajectory(vi.simulate(q0, steps, rho=rho, u=u, dq0=dq0))
+    return sysd, traj
+
+
+def _f(sysd, X, U, lam_guess=None):
+    """One step of f through the projection machinery (K = 0)."""
+    out = sysd.project(np.stack([X, X]), U[None], np.zeros((1, sysd.nU, sysd.nx)))
+    return out.X[1]
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_AB_against_finite_differences(name):
+    sysd, traj = _reference(name)
+    A, B = sysd.linearize(traj)
+    eps = 1e-6
+    for k in [0, 3]:
+        X, U = traj.X[k], traj.U[k]
+        np.testing.assert_allclose(_f(sysd, X, U), traj.X[k + 1], atol=1e-10)
+        Afd = np.zeros_like(A[k])
+        for j in range(sysd.nx):
+            e = np.zeros(sysd.nx)
+            e[j] = eps
+            Afd[:, j] = (_f(sysd, X + e, U) - _f(sysd, X - e, U)) / (2 * eps)
+        Bfd = np.zeros_like(B[k])
+        for j in range(sysd.nU):
+            e = np.zeros(sysd.nU)
+            e[j] = eps
+            Bfd[:, j] = (_f(sysd, X, U + e) - _f(sysd, X, U - e)) / (2 * eps)
+        scale = max(1.0, np.abs(A[k]).max())
+        assert np.abs(A[k] - Afd).max() < 2e-6 * scale
+        assert np.abs(B[k] - Bfd).max() < 2e-6 * max(1.0, np.abs(B[k]).max())

@@ -1,0 +1,191 @@
+"""The midpoint VI as a discrete control system ``X_{k+1} = f(X_k, U_k)``, with its exact
+linearization.
+
+Layout (used by every optimizer and controller in vitraj)
+---------------------------------------------------------
+* State ``X_k = (q_k, p_k, v_k)``: all configurations (``nq``, in
+  ``model.config_names`` order), discrete momenta of the dynamic configurations
+  (``nd``), kinematic velocities ``v_k = (q_k[K] - q_{k-1}[K]) / dt`` (``nk``).
+  ``nx = nq + nd + nk``.
+* Input ``U_k = (u_k, rho_k)``: force inputs (``nu``) and the next kinematic
+  configuration ``rho_k = q_{k+1}[K]`` (``nk``). ``nU = nu + nk``.
+
+``A_k = df/dX`` and ``B_k = df/dU`` are exact: the implicit function theorem on the
+step equations of :mod:`vitraj.dynamics.vi`, evaluated along a whole trajectory at once
+(batched kernels and batched linear solves, no per-step Python loop).
+"""
+
+from __future__ import annotations
+
+import ctypes
+from dataclasses import dataclass
+
+import numpy as np
+
+from .vi import STATUS, ConvergenceError, MidpointVI, Trajectory, _dp
+
+
+@dataclass
+class DiscreteTrajectory:
+    """An admissible discrete trajectory: states ``X`` (N+1, nx), inputs ``U`` (N, nU)
+    and the step multipliers ``lam`` (N, nc)."""
+
+    X: np.ndarray
+    U: np.ndarray
+    lam: np.ndarray
+
+    @property
+    def N(self) -> int:
+        return len(self.U)
+
+
+class DiscreteSystem:
+    """``X_{k+1} = f(X_k, U_k)`` for the midpoint VI ``vi`` (see module docstring)."""
+
+    def __init__(self, vi: MidpointVI):
+        self.vi = vi
+        m = vi.model
+        self.model = m
+        self.nq, self.nd, self.nk, self.nu, self.nc = m.nq, m.nd, m.nk, m.nu, m.nc
+        self.nx = self.nq + self.nd + self.nk
+        self.nU = self.nu + self.nk
+        self.D, self.K = m.dynamic_indices, m.kinematic_indices
+        self.dt = vi.dt
+        lib = vi._lib
+        if lib is not None:
+            lib.vt_project.restype = ctypes.c_int
+            lib.vt_project.argtypes = [ctypes.c_double, ctypes.c_long] + \
+                [ctypes.POINTER(ctypes.c_double)] * 6 + [ctypes.c_double, ctypes.c_int,
+                                                         ctypes.POINTER(ctypes.c_double)]
+        self._lib = lib
+
+    # ----------------------------------------------------------- layout
+    def state(self, q, p, v) -> np.ndarray:
+        return np.concatenate([np.atleast_2d(q), np.atleast_2d(p), np.atleast_2d(v)], axis=-1).squeeze()
+
+    def split_state(self, X):
+        X = np.asarray(X)
+        return X[..., :self.nq], X[..., self.nq:self.nq + self.nd], X[..., self.nq + self.nd:]
+
+    def split_input(self, U):
+        U = np.asarray(U)
+        return U[..., :self.nu], U[..., self.nu:]
+
+    def state_names(self) -> list:
+        m = self.model
+        return (list(m.config_names) + [f"p_{n}" for n in m.dynamic_names]
+                + [f"v_{n}" for n in m.kinematic_names])
+
+    def input_names(self) -> list:
+        return list(self.model.input_names) + [f"rho_{n}" for n in self.model.kinematic_names]
+
+    def from_trajectory(self, traj: Trajectory) -> DiscreteTrajectory:
+        X = np.concatenate([traj.q, traj.p, traj.v], axis=1)
+        U = np.concatenate([traj.u, traj.rho], axis=1)
+        return DiscreteTrajectory(X, U, traj.lam)
+
+    # ----------------------------------------------------------- simulate
+    def simulate(self, X0, U) -> DiscreteTrajectory:
+        """Open-loop simulation from ``X0`` with inputs ``U`` (N, nU)."""
+        q0, p0, v0 = self.split_state(np.asarray(X0, float))
+        u, rho = self.split_input(np.asarray(U, float))
+        dq0 = np.zeros(self.nq)
+        dq0[self.K] = v0
+        tr = self.vi.simulate(q0, len(U), rho=rho, u=u, dq0=dq0, p0=p0)
+        return self.from_trajectory(tr)
+
+    def project(self, alpha, mu, K) -> DiscreteTrajectory:
+        """The projection ``P(alpha, mu)``: ``X_0 = alpha_0``,
+        ``U_k = mu_k + K_k (alpha_k - X_k)``, ``X_{k+1} = f(X_k, U_k)``.
+        Raises :class:`~vitraj.dynamics.vi.ConvergenceError` when a step fails."""
+        alpha = np.ascontiguousarray(alpha, dtype=float)
+        mu = np.ascontiguousarray(mu, dtype=float)
+        K = np.ascontiguousarray(K, dtype=float)
+        N = len(mu)
+        if self._lib is not None:
+            X = np.empty((N + 1, self.nx))
+            U = np.empty((N, self.nU))
+            lam = np.zeros((max(N, 1), max(self.nc, 1)))
+            info = np.zeros(3)
+            st = self._lib.vt_project(self.dt, N, _dp(alpha), _dp(mu), _dp(K), _dp(X), _dp(U), _dp(lam),
+                                      self.vi.tol, self.vi.max_iter, _dp(info))
+            if st != 0:
+                raise ConvergenceError(info[0], info[2], info[1], STATUS.get(st, f"status {st}"))
+            return DiscreteTrajectory(X, U, lam[:N, :self.nc])
+        X = np.empty((N + 1, self.nx))
+        U = np.empty((N, self.nU))
+        lam = np.zeros((N, self.nc))
+        X[0] = alpha[0]
+        lam_prev = np.zeros(self.nc)
+        for k in range(N):
+            U[k] = mu[k] + K[k] @ (alpha[k] - X[k])
+            q1, p1, _ = self.split_state(X[k])
+            u1, rho1 = self.split_input(U[k])
+            guess = q1 if k == 0 else 2 * q1 - X[k - 1, :self.nq]
+            q2, p2, lam[k] = self.vi._step_numpy(k, q1, p1, u1, rho1, guess, lam_prev)
+            lam_prev = lam[k]
+            X[k + 1] = np.concatenate([q2, p2, (rho1 - q1[self.K]) / self.dt])
+        return DiscreteTrajectory(X, U, lam)
+
+    # ----------------------------------------------------------- linearize
+    def _blocks(self, X, U, lam):
+        """Batched evaluation of every term the derivatives need."""
+        dt = self.dt
+        q1 = X[:-1, :self.nq]
+        q2 = X[1:, :self.nq]
+        kern = self.vi.kernels
+        qm, v = 0.5 * (q1 + q2), (q2 - q1) / dt
+        lg = kern.lag2(qm, v)
+        Lqq, Lqdq, Ldqdq = lg["Lqq"], lg["Lqdq"], lg["Ldqdq"]
+        LdqqT = np.swapaxes(Lqdq, 1, 2)  # [i, j] = d2L / d(dq_i) dq_j
+        D2D1 = 0.25 * dt * Lqq + 0.5 * Lqdq - 0.5 * LdqqT - Ldqdq / dt  # d(D1 Ld)_i / dq2_j
+        D1D1 = 0.25 * dt * Lqq - 0.5 * Lqdq - 0.5 * LdqqT + Ldqdq / dt
+        D1D2 = 0.25 * dt * Lqq - 0.5 * Lqdq + 0.5 * LdqqT - Ldqdq / dt  # d(D2 Ld)_i / dq1_j
+        D2D2 = 0.25 * dt * Lqq + 0.5 * Lqdq + 0.5 * LdqqT + Ldqdq / dt
+        c1a, c1b = kern.con1(q1), kern.con1(q2)
+        D2h1 = kern.con2(q1)["D2h"]
+        return dict(lg=lg, D2D1=D2D1, D1D1=D1D1, D1D2=D1D2, D2D2=D2D2, Dh1=c1a["Dh"], Dh2=c1b["Dh"],
+                    D2h1=D2h1, q1=q1, q2=q2)
+
+    def linearize(self, traj: DiscreteTrajectory):
+        """Exact ``A_k = df/dX`` (N, nx, nx) and ``B_k = df/dU`` (N, nx, nU) along ``traj``."""
+        X, U, lam = traj.X, traj.U, traj.lam
+        N = len(U)
+        nq, nd, nk, nu, nc = self.nq, self.nd, self.nk, self.nu, self.nc
+        D, K = self.D, self.K
+        b = self._blocks(X, U, lam)
+        c = self.model.damping_vector()
+        Bmat = self.model.input_matrix()
+        nsys = nd + nc
+        J = np.zeros((N, nsys, nsys))
+        J[:, :nd, :nd] = b["D2D1"][:, D][:, :, D] - np.diag(c[D])
+        J[:, :nd, nd:] = -np.swapaxes(b["Dh1"][:, :, D], 1, 2)
+        J[:, nd:, :nd] = b["Dh2"][:, :, D]
+        # right-hand side columns: parameters z = (q1 [nq], p1 [nd], u1 [nu], rho [nk])
+        npar = nq + nd + nu + nk
+        Rz = np.zeros((N, nsys, npar))
+        # dR1/dq1: D1D1 L_d + c (damping) - lam . D2h(q1)
+        dR1dq1 = b["D1D1"][:, D, :].copy()
+        dR1dq1[:, np.arange(nd), D] += c[D]
+        if nc:
+            dR1dq1 -= np.einsum("nc,ncij->nij", lam, b["D2h1"])[:, D, :]
+        Rz[:, :nd, :nq] = dR1dq1
+        Rz[:, :nd, nq:nq + nd] = np.eye(nd)
+        Rz[:, :nd, nq + nd:nq + nd + nu] = self.dt * Bmat[D]
+        Rz[:, :nd, nq + nd + nu:] = b["D2D1"][:, D][:, :, K]
+        Rz[:, nd:, nq + nd + nu:] = b["Dh2"][:, :, K]
+        dy = -np.linalg.solve(J, Rz)  # (N, nsys, npar): d(q2D, lam)/dz
+        dq2 = np.zeros((N, nq, npar))
+        dq2[:, D, :] = dy[:, :nd, :]
+        dq2[:, K, nq + nd + nu + np.arange(nk)] = 1.0
+        # p2 = D2 L_d(q1, q2): direct q1 dependence plus through q2
+        dp2 = np.einsum("nij,njz->niz", b["D2D2"][:, D, :], dq2)
+        dp2[:, :, :nq] += b["D1D2"][:, D, :]
+        dv2 = np.zeros((N, nk, npar))
+        dv2[:, np.arange(nk), K] = -1.0 / self.dt
+        dv2[:, np.arange(nk), nq + nd + nu + np.arange(nk)] = 1.0 / self.dt
+        dX2 = np.concatenate([dq2, dp2, dv2], axis=1)  # (N, nx, npar)
+        A = np.zeros((N, self.nx, self.nx))
+        A[:, :, :nq + nd] = dX2[:, :, :nq + nd]
+        B = dX2[:, :, nq + nd:]
+        return A, B
