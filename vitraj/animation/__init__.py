@@ -1,0 +1,42 @@
+"""Animation input and mapping: from an animator's motion to a desired trajectory.
+
+Conventions (for the whole package): time in seconds, angles in radians, lengths
+in metres (BVH files: rotations in degrees in the file, converted to radians by
+:meth:`BVH.to_animation`; lengths in the file's unit). Arrays are time-first.
+
+* :mod:`~vitraj.animation.keyframes` -- keyframe channels (constant, linear,
+  Blender-style Bezier with auto-clamped/vector/explicit handles) and their
+  ``*.anim.toml`` format.
+* :mod:`~vitraj.animation.bvh` -- BVH motion capture: read, write, channel
+  selection, rotation orders, forward kinematics.
+* :mod:`~vitraj.animation.resample` -- sampled animations and resampling to the
+  optimizer's ``dt`` with an optional time scale.
+* :mod:`~vitraj.animation.mapping` -- conceptual channels to a dynamic model's
+  configurations (offset, sign, scale, weight; free configurations), the
+  ``*.map.toml`` format and :class:`DesiredTrajectory`.
+* :mod:`~vitraj.animation.skeleton` -- the keyframed humanoid that generates
+  ``models/wave_skeleton.bvh``.
+
+Every malformed input raises :class:`AnimationFileError` (a ``ValueError``)
+naming the file and the line or key.
+"""
+
+from .bvh import BVH, BVHJoint, euler_matrix, format_bvh, parse_bvh, read_bvh, write_bvh
+from .errors import AnimationFileError
+from .keyframes import (Channel, Keyframe, KeyframeAnimation, animation_from_dict,
+                        load_animation, parse_animation)
+from .mapping import (DEFAULT_FREE_NOMINAL, DEFAULT_FREE_WEIGHT, DEFAULT_WEIGHT, ChannelMap,
+                      DesiredTrajectory, FreeConfig, Mapping, desired_trajectory,
+                      load_mapping, mapping_from_dict, parse_mapping)
+from .resample import Animation, ResampledAnimation, SampledAnimation, resample, time_grid
+
+__all__ = [
+    "AnimationFileError",
+    "Keyframe", "Channel", "KeyframeAnimation",
+    "load_animation", "parse_animation", "animation_from_dict",
+    "BVH", "BVHJoint", "read_bvh", "parse_bvh", "write_bvh", "format_bvh", "euler_matrix",
+    "Animation", "SampledAnimation", "ResampledAnimation", "resample", "time_grid",
+    "ChannelMap", "FreeConfig", "Mapping", "DesiredTrajectory",
+    "load_mapping", "parse_mapping", "mapping_from_dict", "desired_trajectory",
+    "DEFAULT_WEIGHT", "DEFAULT_FREE_WEIGHT", "DEFAULT_FREE_NOMINAL",
+]
