@@ -248,3 +248,17 @@ def test_malformed_bvh_names_file_line_and_reason(tmp_path, name, text, line, re
     assert reason in msg, msg
     assert info.value.line == line and info.value.path == str(path)
     assert isinstance(info.value, ValueError)
+
+
+def test_tolerant_layout_crlf_tabs_braces_and_names():
+    text = ("HIERARCHY\r\nROOT Left Hip {\r\n\tOFFSET\t0 0 0\r\n\tCHANNELS 1 Zrotation\r\n"
+            "\tEnd Site {OFFSET 1 0 0}\r\n}\r\nMOTION\r\nFrames:\t2\r\nFrame Time:0.5\r\n"
+            "90\r\n\r\n-90\r\n\r\n")
+    b = parse_bvh(text)
+    assert b.joint_names == ["Left Hip"] and b.channel_names == ["Left Hip.Zrotation"]
+    assert b.frame_time == 0.5
+    np.testing.assert_allclose(b.end_site_positions()["Left Hip"], [[0, 1, 0], [0, -1, 0]],
+                               atol=1e-12)
+    assert parse_bvh(format_bvh(b)) == b
+    with pytest.raises(AnimationFileError, match=r"^<string>:10: frame 0 has 2 values"):
+        parse_bvh(text.replace("90\r\n\r\n-90", "90 1\r\n\r\n-90"))

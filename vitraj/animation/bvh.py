@@ -32,6 +32,7 @@ message names the file, the line and the reason.
 from __future__ import annotations
 
 import fnmatch
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -390,6 +391,8 @@ class BVH:
         SampledAnimation
             Channel names ``"<joint>.<channel>"``, time 0 at frame 0.
         """
+        if self.n_frames == 0:
+            raise ValueError("the clip has no frames")
         names = self.channel_names if channels is None else self.select(channels)
         cols = [self.channel_index(n) for n in names]
         vals = self.frames[:, cols].copy()
@@ -399,8 +402,6 @@ class BVH:
                     vals[:, k] = np.rad2deg(np.unwrap(np.deg2rad(vals[:, k])))
                 if radians:
                     vals[:, k] = np.deg2rad(vals[:, k])
-        if self.n_frames == 0:
-            raise ValueError("the clip has no frames")
         return SampledAnimation(self.times, vals, names, interpolation=interpolation,
                                 name=Path(self.source).stem if self.source else "")
 
@@ -631,15 +632,15 @@ def parse_bvh(text: str, source: str | None = None) -> BVH:
     if n_frames < 0:
         raise lines.error(ln, f"frame count must be >= 0, got {n_frames}")
     ln, s = next_content("'Frame Time: <seconds>'")
-    toks = s.split()
-    if toks[:2] != ["Frame", "Time:"] or len(toks) != 3:
+    m = re.fullmatch(r"Frame\s+Time:\s*(\S+)", s)
+    if not m:
         raise lines.error(ln, f"expected 'Frame Time: <seconds>', got {s!r}")
     try:
-        frame_time = float(toks[2])
+        frame_time = float(m.group(1))
     except ValueError:
-        raise lines.error(ln, f"frame time {toks[2]!r} is not a number") from None
+        raise lines.error(ln, f"frame time {m.group(1)!r} is not a number") from None
     if not (np.isfinite(frame_time) and frame_time > 0):
-        raise lines.error(ln, f"frame time must be > 0, got {toks[2]}")
+        raise lines.error(ln, f"frame time must be > 0, got {m.group(1)}")
     frames = np.zeros((n_frames, nchan))
     k = 0
     for lineno in range(i + 1, len(raw) + 1):

@@ -20,7 +20,8 @@ segment from key *k* to key *k+1* (the last key's interpolation is unused):
 Handles (Bezier only) are given per key and side as
 
 ``"auto"``
-    Blender's *auto-clamped* handles: the handle direction is the mean of the
+    Blender's *auto-clamped* handles (``BKE_nurb_handle_calc`` for F-curves with
+    smoothing "None" and constant extrapolation): the handle direction is the mean of the
     secant slopes to the neighbouring keys, the handle time extent on each side
     is ``dt_side / 2.5614`` (``dt_side`` = time to that neighbour, limited to 5
     times the other side's), the handles are made flat at local extrema and at

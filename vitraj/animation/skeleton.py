@@ -24,8 +24,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from .bvh import BVH, BVHJoint, write_bvh
 from .keyframes import Channel, Keyframe, KeyframeAnimation
 
