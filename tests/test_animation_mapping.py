@@ -8,7 +8,7 @@ import pytest
 from vitraj.animation import (DEFAULT_FREE_NOMINAL, DEFAULT_FREE_WEIGHT, DEFAULT_WEIGHT,
                               AnimationFileError, ChannelMap, DesiredTrajectory, Mapping,
                               desired_trajectory, load_animation, load_mapping, parse_animation,
-                              parse_mapping, read_bvh)
+                              parse_mapping, read_animation, read_bvh)
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 
@@ -174,3 +174,14 @@ def test_malformed_mapping_files_name_file_and_key(tmp_path, name, text, pattern
 def test_non_string_config_names_are_rejected():
     with pytest.raises(TypeError, match="config_names"):
         desired_trajectory(ANIM, Mapping([ChannelMap("a", "x")]), StandIn(["x", 3]), 0.5)
+
+
+def test_read_animation_dispatches_on_extension(tmp_path):
+    k = read_animation(MODELS / "waving_arm.anim.toml")
+    assert k.channel_names == ("shoulder", "elbow")
+    b = read_animation(MODELS / "wave_skeleton.bvh")
+    assert "LeftForearm.Zrotation" in b.channel_names and b.end_time == pytest.approx(4.0)
+    bad = tmp_path / "clip.fbx"
+    bad.write_text("")
+    with pytest.raises(AnimationFileError, match=r"clip\.fbx: unknown animation file type"):
+        read_animation(bad)

@@ -14,6 +14,7 @@ in metres (BVH files: rotations in degrees in the file, converted to radians by
 * :mod:`~vitraj.animation.mapping` -- conceptual channels to a dynamic model's
   configurations (offset, sign, scale, weight; free configurations), the
   ``*.map.toml`` format and :class:`DesiredTrajectory`.
+* :func:`read_animation` -- open a ``*.anim.toml`` or ``*.bvh`` file by extension.
 * :mod:`~vitraj.animation.skeleton` -- the keyframed humanoid that generates
   ``models/wave_skeleton.bvh``.
 
@@ -25,6 +26,7 @@ from .bvh import BVH, BVHJoint, euler_matrix, format_bvh, parse_bvh, read_bvh, w
 from .errors import AnimationFileError
 from .keyframes import (Channel, Keyframe, KeyframeAnimation, animation_from_dict,
                         load_animation, parse_animation)
+from .loading import read_animation
 from .mapping import (DEFAULT_FREE_NOMINAL, DEFAULT_FREE_WEIGHT, DEFAULT_WEIGHT, ChannelMap,
                       DesiredTrajectory, FreeConfig, Mapping, desired_trajectory,
                       load_mapping, mapping_from_dict, parse_mapping)
@@ -33,7 +35,7 @@ from .resample import Animation, ResampledAnimation, SampledAnimation, resample,
 __all__ = [
     "AnimationFileError",
     "Keyframe", "Channel", "KeyframeAnimation",
-    "load_animation", "parse_animation", "animation_from_dict",
+    "load_animation", "parse_animation", "animation_from_dict", "read_animation",
     "BVH", "BVHJoint", "read_bvh", "parse_bvh", "write_bvh", "format_bvh", "euler_matrix",
     "Animation", "SampledAnimation", "ResampledAnimation", "resample", "time_grid",
     "ChannelMap", "FreeConfig", "Mapping", "DesiredTrajectory",
