@@ -1,0 +1,137 @@
+"""Discrete projection-operator optimization against independent references."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from tests import builders
+from vitraj.dynamics.discrete import DiscreteSystem
+from vitraj.dynamics.vi import MidpointVI, project_configuration
+from vitraj.model.model import ModelBuilder
+from vitraj.optimize.cost import TrackingCost
+from vitraj.optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
+from vitraj.optimize.pronto import OptimizationWarning, Schedule
+
+
+def mass_spring():
+    """Linear: a unit mass on a spring with a force input (f is linear in X, U)."""
+    b = ModelBuilder("mass_spring", gravity=(0, 0, 0))
+    b.add_frame("x", "world", "tx", config="x")
+    b.add_body("m", "x", 1.0)
+    b.add_config_spring("k", "x", 4.0)
+    b.add_damping("x", 0.1)
+    b.add_force_input("f", "x")
+    return b.build()
+
+
+def _kkt_optimum(A, B, X0, cost):
+    """Dense solve of min ½ sum e'Qe + ½ e'Re + ½ eN'P1 eN s.t. X_{k+1} = A X_k + B U_k + c_k."""
+    N, nx, nU = B.shape[0], A.shape[1], B.shape[2]
+    nz = (N + 1) * nx + N * nU
+    H = np.zeros((nz, nz))
+    g = np.zeros(nz)
+    ix = lambda k: slice(k * nx, (k + 1) * nx)
+    iu = lambda k: slice((N + 1) * nx + k * nU, (N + 1) * nx + (k + 1) * nU)
+    for k in range(N):
+        H[ix(k), ix(k)] = cost.Q[k]
+        g[ix(k)] = -cost.Q[k] @ cost.Xd[k]
+        H[iu(k), iu(k)] = cost.R[k]
+        g[iu(k)] = -cost.R[k] @ cost.Ud[k]
+    H[ix(N), ix(N)] = cost.P1
+    g[ix(N)] = -cost.P1 @ cost.Xd[N]
+    return H, g, ix, iu, nz
+
+
+def test_linear_system_one_iteration_reaches_kkt_optimum():
+    model = mass_spring()
+    vi = MidpointVI(model, 0.05, tol=1e-13)
+    sysd = DiscreteSystem(vi)
+    N = 40
+    t = np.arange(N + 1) * 0.05
+    Xd = np.zeros((N + 1, sysd.nx))
+    Xd[:, 0] = np.sin(2 * t)
+    Ud = np.zeros((N, sysd.nU))
+    cost = TrackingCost(Xd, Ud, Q=[10.0, 0.1], R=[0.01])
+    eta0 = initial_trajectory(sysd, [0.0], N)
+    A, B = sysd.linearize(eta0)
+    # the affine map: X_{k+1} = A X_k + B U_k + c_k (c from the simulated trajectory)
+    c = eta0.X[1:] - np.einsum("nij,nj->ni", A, eta0.X[:-1]) - np.einsum("nij,nj->ni", B, eta0.U)
+    H, g, ix, iu, nz = _kkt_optimum(A, B, eta0.X[0], cost)
+    Aeq = np.zeros(((N + 1) * sysd.nx, nz))
+    beq = np.zeros((N + 1) * sysd.nx)
+    Aeq[ix(0), ix(0)] = np.eye(sysd.nx)
+    beq[ix(0)] = eta0.X[0]
+    for k in range(N):
+        r = slice((k + 1) * sysd.nx, (k + 2) * sysd.nx)
+        Aeq[r, ix(k + 1)] = np.eye(sysd.nx)
+        Aeq[r, ix(k)] = -A[k]
+        Aeq[r, iu(k)] = -B[k]
+        beq[r] = c[k]
+    KKT = np.block([[H, Aeq.T], [Aeq, np.zeros((len(beq), len(beq)))]])
+    sol = np.linalg.solve(KKT, np.concatenate([-g, beq]))[:nz]
+    res = DiscreteProblem(sysd, cost).solve(eta0, schedule="quasi-newton", max_iter=5, atol=1e-10)
+    assert res.converged
+    assert res.history[0].step == 1.0 and res.iterations <= 2  # one Newton step, then the stop test
+    X_opt = np.array([sol[ix(k)] for k in range(N + 1)])
+    np.testing.assert_allclose(res.trajectory.X, X_opt, atol=1e-8)
+    assert np.isclose(res.cost, cost.value(X_opt, np.array([sol[iu(k)] for k in range(N)])), rtol=1e-9)
+
+
+def _arm_problem(N=150, dt=0.01):
+    arm = builders.string_arm()
+    vi = MidpointVI(arm, dt, tol=1e-12)
+    sysd = DiscreteSystem(vi)
+    q0 = project_configuration(arm, [0.9, 0.6, 0.1, 2.0])
+    t = np.arange(1, N + 1) * dt
+    rho = np.column_stack([0.1 + 0.1 * np.sin(2 * t), 2.0 - 0.08 * np.sin(3 * t)])
+    ref = sysd.from_trajectory(vi.simulate(q0, N, rho=rho))  # feasible reference
+    return arm, sysd, ref, q0
+
+
+def test_cost_derivative_matches_finite_differences():
+    arm, sysd, ref, q0 = _arm_problem(N=60)
+    Q = np.diag([100, 100, 0.01, 0.01, 0.0, 0.0, 0.01, 0.01])
+    cost = TrackingCost(ref.X, ref.U, Q=Q, R=np.diag([0.01, 0.01]))
+    prob = DiscreteProblem(sysd, cost)
+    eta = initial_trajectory(sysd, q0, 60)
+    lin = prob.linearize(eta)
+    K = prob.projection_gains(eta, lin)
+    for method in ("steepest", "quasi-newton"):
+        zeta, dgz = prob.descent(eta, lin, K, method)
+        eps = 1e-5
+        gp = prob.cost(prob.project(prob.step(eta, zeta, eps), K))
+        gm = prob.cost(prob.project(prob.step(eta, zeta, -eps), K))
+        assert np.isclose((gp - gm) / (2 * eps), dgz, rtol=1e-6)
+        assert dgz < 0
+
+
+def test_feasible_tracking_drives_cost_to_zero():
+    arm, sysd, ref, q0 = _arm_problem()
+    Q = np.diag([100, 100, 1, 1, 0.1, 0.1, 0.1, 0.1])
+    cost = TrackingCost(ref.X, ref.U, Q=Q, R=np.diag([0.1, 0.1]))
+    eta0 = initial_trajectory(sysd, q0, len(ref.U))
+    g0 = cost.value(eta0.X, eta0.U)
+    res = DiscreteProblem(sysd, cost).solve(eta0, schedule=[("steepest", 2), ("quasi-newton", None)],
+                                            max_iter=40, atol=1e-14)
+    assert res.cost < 1e-8 * g0, (res.cost, g0)
+    assert [h.method for h in res.history[:2]] == ["steepest", "steepest"]
+    assert res.gains.shape == (len(ref.U), sysd.nU, sysd.nx)
+
+
+def test_non_convergence_warns_and_returns_best():
+    arm, sysd, ref, q0 = _arm_problem(N=80)
+    cost = TrackingCost(ref.X, ref.U, Q=np.eye(sysd.nx), R=np.eye(sysd.nU))
+    eta0 = initial_trajectory(sysd, q0, 80)
+    with pytest.warns(OptimizationWarning):
+        res = DiscreteProblem(sysd, cost).solve(eta0, schedule="steepest", max_iter=2, atol=0, rtol=0)
+    assert not res.converged and res.iterations == 2
+    assert res.cost <= cost.value(eta0.X, eta0.U)
+    assert np.all(np.diff(res.costs) <= 0)
+
+
+def test_schedule():
+    s = Schedule([("steepest", 2), ("quasi-newton", None)])
+    assert [s.method(i) for i in range(4)] == ["steepest", "steepest", "quasi-newton", "quasi-newton"]
+    with pytest.raises(ValueError):
+        Schedule("gradient")

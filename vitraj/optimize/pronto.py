@@ -1,0 +1,238 @@
+"""Projection-operator trajectory optimization (Hauser's PRONTO): one loop, any time base.
+
+The loop (:func:`optimize`) knows only the :class:`Problem` protocol: a time base
+(discrete here, continuous in :mod:`vitraj.optimize.continuous`) supplies the
+linearization, the projection, the LQ descent direction and the cost. Each iteration:
+
+1. linearize along the admissible trajectory ``eta_i`` and redesign the projection's
+   LQR gains about it (weights ``Q_proj``, ``R_proj``);
+2. descent direction ``zeta = argmin Dg.zeta + ½ q(zeta, zeta)`` over the tangent
+   space, with ``q`` the identity (steepest), the cost Hessians (quasi-Newton), or the
+   full second derivative (Newton). When a direction is not a descent direction or
+   the quadratic model is not positive definite on the tangent space, the next lower
+   order is used; every fallback is recorded;
+3. stop when ``-Dg.zeta <= max(atol, rtol * g(eta_i))``;
+4. Armijo: the first ``gamma = beta^j`` with
+   ``g(P(eta + gamma zeta)) <= g(eta) + alpha gamma Dg.zeta``; a trial whose projection
+   fails to simulate counts as rejected;
+5. ``eta_{i+1} = P(eta_i + gamma zeta)``.
+
+Solvers know nothing about output: observers (callables) receive every
+:class:`IterationRecord`.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..control import NotPositiveDefiniteError
+from ..dynamics.vi import ConvergenceError
+
+METHOD_ORDER = ("steepest", "quasi-newton", "newton")
+
+
+class OptimizationWarning(UserWarning):
+    """The optimizer stopped before converging; the best admissible trajectory is returned."""
+
+
+class NotDescentError(ArithmeticError):
+    """A descent direction with ``Dg.zeta >= 0``."""
+
+
+@dataclass
+class IterationRecord:
+    """One iteration: cost before the step, ``Dg.zeta``, method used (after fallbacks),
+    accepted step length, Armijo backtracks, wall time (s) and fallbacks taken."""
+
+    iteration: int
+    cost: float
+    dgz: float
+    method: str
+    step: float
+    backtracks: int
+    time: float
+    fallbacks: list = field(default_factory=list)
+
+
+@dataclass
+class OptimizationResult:
+    """Result of :func:`optimize`.
+
+    Attributes
+    ----------
+    trajectory : the final admissible trajectory (time-base specific; discrete: X, U, lam)
+    gains : feedback gains of the final projection (discrete: ``K`` (N, nU, nx), with
+        ``U = mu + K (alpha - X)``)
+    cost : final cost
+    history : list of IterationRecord
+    converged : bool
+    message : str
+    total_time : float (s)
+    """
+
+    trajectory: object
+    gains: np.ndarray
+    cost: float
+    history: list
+    converged: bool
+    message: str
+    total_time: float
+
+    @property
+    def iterations(self) -> int:
+        return len(self.history)
+
+    @property
+    def costs(self) -> np.ndarray:
+        return np.array([h.cost for h in self.history] + [self.cost])
+
+    def history_arrays(self) -> dict:
+        """Per-iteration arrays (for saving)."""
+        return {
+            "iteration": np.array([h.iteration for h in self.history], dtype=int),
+            "cost": np.array([h.cost for h in self.history]),
+            "dgz": np.array([h.dgz for h in self.history]),
+            "method": np.array([h.method for h in self.history]),
+            "step": np.array([h.step for h in self.history]),
+            "backtracks": np.array([h.backtracks for h in self.history], dtype=int),
+            "time": np.array([h.time for h in self.history]),
+        }
+
+
+class Schedule:
+    """Which descent method to use at each iteration.
+
+    ``Schedule([("steepest", 4), ("newton", None)])``: steepest for iterations 0-3,
+    then Newton. A plain string means that method throughout.
+    """
+
+    def __init__(self, spec):
+        if isinstance(spec, str):
+            spec = [(spec, None)]
+        self.spec = []
+        for method, count in spec:
+            if method not in METHOD_ORDER:
+                raise ValueError(f"unknown descent method {method!r}; expected one of {METHOD_ORDER}")
+            if count is not None and int(count) < 0:
+                raise ValueError("iteration counts must be non-negative")
+            self.spec.append((method, None if count is None else int(count)))
+
+    def method(self, i: int) -> str:
+        for method, count in self.spec:
+            if count is None or i < count:
+                return method
+            i -= count
+        return self.spec[-1][0]
+
+
+def optimize(problem, eta0, schedule="quasi-newton", max_iter=50, atol=1e-9, rtol=1e-12,
+             armijo_alpha=1e-4, armijo_beta=0.7, max_backtracks=30, observers=()):
+    """Minimize ``g(xi) = h(P(xi))`` from the admissible trajectory ``eta0``.
+
+    Parameters
+    ----------
+    problem : Problem
+        A time base: see :class:`Problem`.
+    eta0 : admissible initial trajectory
+    schedule : str, list of (method, count), or Schedule
+    max_iter : int
+    atol, rtol : float
+        Stop when ``-Dg.zeta <= max(atol, rtol * g)``.
+    armijo_alpha, armijo_beta : float
+        Sufficient-decrease parameter and backtracking factor, both in (0, 1).
+    max_backtracks : int
+    observers : iterable of callables ``observer(record, problem, eta)``
+
+    Returns
+    -------
+    OptimizationResult
+        Never raises for non-convergence: it warns (:class:`OptimizationWarning`) and
+        returns the best admissible trajectory found.
+    """
+    if not 0 < armijo_alpha < 1 or not 0 < armijo_beta < 1:
+        raise ValueError("armijo_alpha and armijo_beta must lie in (0, 1)")
+    sched = schedule if isinstance(schedule, Schedule) else Schedule(schedule)
+    t_start = time.perf_counter()
+    eta = eta0
+    g = problem.cost(eta)
+    history = []
+    converged, message = False, f"maximum number of iterations ({max_iter}) reached"
+    gains = None
+    for i in range(max_iter + 1):
+        t_it = time.perf_counter()
+        lin = problem.linearize(eta)
+        gains = problem.projection_gains(eta, lin)
+        if i == max_iter:
+            break
+        wanted = sched.method(i)
+        fallbacks = []
+        zeta = dgz = None
+        for method in METHOD_ORDER[:METHOD_ORDER.index(wanted) + 1][::-1]:
+            try:
+                zeta, dgz = problem.descent(eta, lin, gains, method)
+                if not dgz < 0:
+                    raise NotDescentError(f"Dg.zeta = {dgz:.3e} >= 0")
+                break
+            except (NotPositiveDefiniteError, NotDescentError, np.linalg.LinAlgError) as exc:
+                fallbacks.append(f"{method}: {exc}")
+                zeta = None
+        if zeta is None:
+            message = "no descent direction found: " + "; ".join(fallbacks)
+            if dgz is not None and abs(dgz) <= max(atol, rtol * abs(g)):
+                converged, message = True, "converged (|Dg.zeta| below tolerance)"
+            history.append(IterationRecord(i, g, float(dgz or 0.0), "none", 0.0, 0,
+                                           time.perf_counter() - t_it, fallbacks))
+            _notify(observers, history[-1], problem, eta)
+            break
+        if -dgz <= max(atol, rtol * abs(g)):
+            converged, message = True, f"converged: -Dg.zeta = {-dgz:.3e} <= tolerance"
+            history.append(IterationRecord(i, g, dgz, method, 0.0, 0, time.perf_counter() - t_it, fallbacks))
+            _notify(observers, history[-1], problem, eta)
+            break
+        gamma, accepted = 1.0, None
+        for j in range(max_backtracks + 1):
+            try:
+                trial = problem.project(problem.step(eta, zeta, gamma), gains)
+                g_trial = problem.cost(trial)
+                if np.isfinite(g_trial) and g_trial <= g + armijo_alpha * gamma * dgz:
+                    accepted = (trial, g_trial, j)
+                    break
+            except ConvergenceError:
+                pass  # left the projection's domain: rejected
+            gamma *= armijo_beta
+        rec = IterationRecord(i, g, dgz, method, gamma if accepted else 0.0,
+                              accepted[2] if accepted else max_backtracks, 0.0, fallbacks)
+        if accepted is None:
+            rec.time = time.perf_counter() - t_it
+            history.append(rec)
+            _notify(observers, rec, problem, eta)
+            message = f"line search failed after {max_backtracks} backtracks"
+            break
+        eta, g = accepted[0], accepted[1]
+        rec.time = time.perf_counter() - t_it
+        history.append(rec)
+        _notify(observers, rec, problem, eta)
+    total = time.perf_counter() - t_start
+    if not converged:
+        warnings.warn(f"optimization did not converge: {message}; returning the best admissible "
+                      "trajectory found", OptimizationWarning, stacklevel=2)
+    return OptimizationResult(eta, gains, g, history, converged, message, total)
+
+
+def _notify(observers, record, problem, eta):
+    for obs in observers:
+        obs(record, problem, eta)
+
+
+class Problem:
+    """The protocol a time base implements for :func:`optimize` (documentation only).
+
+    ``cost(eta) -> float``; ``linearize(eta) -> lin``; ``projection_gains(eta, lin) -> K``;
+    ``descent(eta, lin, K, method) -> (zeta, Dg.zeta)`` (may raise
+    ``NotPositiveDefiniteError``); ``step(eta, zeta, gamma) -> xi`` (a curve, not
+    admissible); ``project(xi, K) -> eta`` (may raise ``ConvergenceError``).
+    """
