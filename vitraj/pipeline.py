@@ -1,0 +1,93 @@
+"""From animation to marionette: the seed paper's main job, end to end.
+
+``run_tracking(model, animation, mapping, dt)`` maps the animation onto the model,
+builds the tracking cost (mapped configurations heavy, free ones light, as the seed
+paper §III), makes the desired initial pose consistent with the strings, simulates
+constant inputs for the initial trajectory (paper §IV), and optimizes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .dynamics.discrete import DiscreteSystem
+from .dynamics.vi import MidpointVI, project_configuration
+from .model.elements import DistanceConstraint
+from .optimize.cost import TrackingCost
+from .optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
+
+MODELS_DIR_CANDIDATES = ("models",)
+
+
+def models_dir() -> Path:
+    """The shipped ``models/`` folder: ``$VITRAJ_MODELS``, ``./models``, the source
+    checkout's, or the installed copy under ``<prefix>/share/vitraj/models``."""
+    import os
+    import sys
+
+    cands = [os.environ.get("VITRAJ_MODELS"), "models", Path(__file__).resolve().parents[1] / "models",
+             Path(sys.prefix) / "share" / "vitraj" / "models"]
+    for c in cands:
+        if c and (Path(c) / "marionette_arm.toml").is_file():
+            return Path(c)
+    raise FileNotFoundError("cannot find the shipped models/ folder; set $VITRAJ_MODELS")
+
+
+def consistent_pose(model, q):
+    """Make a desired pose consistent with the strings: every string whose length is
+    kinematic gets the length it has in this pose; then the dynamic configurations are
+    projected onto the remaining constraints."""
+    q = np.array(q, dtype=float)
+    G = model.kernels().frames(q)["G"]
+    idx = {f.name: i for i, f in enumerate(model.frames)}
+
+    def world(point):
+        if point.frame == "world":
+            return np.asarray(point.xyz)
+        g = G[idx[point.frame]]
+        return g[:, 3] + g[:, :3] @ np.asarray(point.xyz)
+
+    for c in model.constraints:
+        if isinstance(c, DistanceConstraint) and c.length_config is not None:
+            q[model.config_index(c.length_config)] = np.linalg.norm(world(c.a) - world(c.b))
+    return project_configuration(model, q)
+
+
+@dataclass
+class TrackingRun:
+    model: object
+    system: DiscreteSystem
+    desired: object
+    cost: TrackingCost
+    eta0: object
+    result: object
+    weights: dict
+
+
+def tracking_problem(model, desired, dt, momentum_weight=1e-3, input_weight=1e-4, tol=1e-11):
+    """Discrete system, tracking cost and initial trajectory for a desired trajectory."""
+    vi = MidpointVI(model, dt, tol=tol)
+    system = DiscreteSystem(vi)
+    qd = desired.q
+    Xd, Ud = desired_states(system, qd)
+    wq = np.asarray(desired.weights, float)
+    wv = wq[system.K]
+    Q = np.diag(np.concatenate([wq, np.full(system.nd, momentum_weight), wv]))
+    R = np.diag(np.concatenate([np.full(system.nu, input_weight), np.full(system.nk, input_weight)]))
+    cost = TrackingCost(Xd, Ud, Q=Q, R=R)
+    q0 = consistent_pose(model, qd[0])
+    eta0 = initial_trajectory(system, q0, len(qd) - 1)
+    weights = {"Q": np.diag(Q).tolist(), "R": np.diag(R).tolist()}
+    return system, cost, eta0, weights
+
+
+def run_tracking(model, desired, dt, schedule=(("steepest", 4), ("quasi-newton", None)), max_iter=60,
+                 observers=(), **options):
+    """Optimize ``model`` to track ``desired`` (a DesiredTrajectory). Returns TrackingRun."""
+    system, cost, eta0, weights = tracking_problem(model, desired, dt)
+    problem = DiscreteProblem(system, cost)
+    result = problem.solve(eta0, schedule=list(schedule), max_iter=max_iter, observers=observers, **options)
+    return TrackingRun(model, system, desired, cost, eta0, result, weights)
