@@ -175,7 +175,7 @@ _CONSTRAINT_KEYS = {"distance": ("name", "type", "a", "b", "length", "length_con
                     "point": ("name", "type", "a", "b", "axes")}
 _POINT_KEYS = ("frame", "xyz")
 # builder key prefixes (see ModelBuilder) -> file table names
-_BUILDER_FIELDS = {".kind": ".type", ".neutral": ".neutral"}
+_BUILDER_FIELDS = {".kind": ".type"}
 
 _MISSING = object()
 
