@@ -1,0 +1,44 @@
+"""The vitraj command end to end, on short runs."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from vitraj.cli import main
+
+
+def test_inspect(capsys):
+    assert main(["inspect", "models/marionette_arm.toml"]) == 0
+    out = capsys.readouterr().out
+    assert "shoulder, elbow" in out and "string_x, string_length" in out
+
+
+def test_simulate_writes_trajectory(tmp_path):
+    assert main(["simulate", "--duration", "0.5", "--out", str(tmp_path / "sim"), "-q"]) == 0
+    r = np.load(tmp_path / "sim" / "result.npz")
+    assert r["q"].shape == (51, 4)
+    meta = json.loads((tmp_path / "sim" / "result.json").read_text())
+    assert meta["max_constraint_residual"] < 1e-9
+
+
+def test_optimize_short_clip(tmp_path):
+    out = tmp_path / "opt"
+    assert main(["optimize", "--duration", "1.0", "--max-iter", "8", "--out", str(out), "-q"]) == 0
+    r = np.load(out / "result.npz")
+    meta = json.loads((out / "result.json").read_text())
+    assert r["X"].shape == (101, 8) and r["U"].shape == (100, 2) and r["K"].shape == (100, 2, 8)
+    assert meta["final_cost"] < meta["initial_cost"]
+    assert len(r["history_cost"]) == meta["iterations"]
+    assert np.all(np.diff(r["history_cost"]) <= 0)
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no partial directory left
+
+
+def test_bad_model_file_exits_2(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[model]\nname = 'x'\ngravity = [0, -9.8, 0]\n[[frame]]\nname = 'a'\nparent = 'nowhere'\ntype = 'rz'\nconfig = 'a'\n")
+    assert main(["inspect", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "nowhere" in err
