@@ -97,6 +97,9 @@ def _spatial_model():
     b.add_distance_constraint("rod", ("tip", (0, 0.1, 0)), "world", length=1.3)
     b.add_distance_constraint("string", "tip", ("x", (0, 0, 2)), length_config="slide")
     b.add_plane_constraint("floor", ("tip", (0.1, 0, 0)), "world", normal=(0, 0, 1))
+    for i, n in enumerate(np.random.default_rng(7).normal(size=(8, 3))):
+        # re-normalizing a unit vector can move it by an ulp; the writer must cope
+        b.add_plane_constraint(f"plane{i}", "tip", ("off", (0, 0.1 * i, 0)), normal=n)
     b.add_point_constraint("pin", "off", ("world", (1, 2, 3)), axes="zx")
     return b.build()
 

@@ -743,6 +743,33 @@ def _table(name: str, items: dict, array=True) -> str:
     return "\n".join([head] + [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in items.items()]) + "\n"
 
 
+def _stable_normal(n) -> tuple:
+    """A vector whose normalization (as :class:`ModelBuilder` does it) gives back the unit
+    vector ``n`` bit for bit, so that a saved plane constraint reloads identically
+    (``n / |n|`` is not idempotent in floating point: about a third of unit vectors
+    move by an ulp when normalized again)."""
+    n = np.asarray(n, dtype=float)
+
+    def same(c):
+        return np.array_equal(c / np.linalg.norm(c), n)
+
+    if same(n):
+        return tuple(n.tolist())
+    for k in range(1, 64):
+        for sgn in (1, -1):
+            c = n * (1 + sgn * k * 2.0 ** -53)
+            if same(c):
+                return tuple(c.tolist())
+    for i in range(3):
+        for direction in (np.inf, -np.inf):
+            c = n.copy()
+            for _ in range(4):
+                c[i] = np.nextafter(c[i], direction)
+                if same(c):
+                    return tuple(c.tolist())
+    return tuple(n.tolist())  # pragma: no cover - not observed
+
+
 def model_to_toml(model: Model) -> str:
     """The text of ``model`` in the model-file format (see :func:`save_model`)."""
     I3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -788,7 +815,7 @@ def model_to_toml(model: Model) -> str:
                 d["length"] = c.length
         elif isinstance(c, PlaneConstraint):
             d = {"name": c.name, "type": "plane", "point": c.point, "origin": c.origin,
-                 "normal": c.normal}
+                 "normal": _stable_normal(c.normal)}
         elif isinstance(c, PointConstraint):
             d = {"name": c.name, "type": "point", "a": c.a, "b": c.b, "axes": c.axes}
         else:  # pragma: no cover - future constraint types
