@@ -145,7 +145,7 @@ from .elements import (
 )
 from .model import Model, ModelBuilder, ModelError
 
-__all__ = ["load_model", "save_model", "model_path", "bundled_models", "MODELS_DIR",
+__all__ = ["load_model", "save_model", "model_to_toml", "model_path", "bundled_models", "MODELS_DIR",
            "DEFAULT_MODEL"]
 
 #: The repository's ``models/`` directory (bundled model files).
