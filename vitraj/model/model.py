@@ -242,6 +242,12 @@ class Model:
     constraint_values = constraints_value
     h = constraints_value
 
+    def to_pinocchio(self):
+        """The equivalent ``pinocchio.Model`` (see :func:`vitraj.model.pinocchio_io.to_pinocchio`)."""
+        from .pinocchio_io import to_pinocchio
+
+        return to_pinocchio(self)
+
     def __repr__(self):
         return (f"Model({self.name!r}: {self.nd} dynamic, {self.nk} kinematic, "
                 f"{self.nu} inputs, {self.nc} constraints)")
@@ -262,8 +268,13 @@ class ModelBuilder:
     def __init__(self, name: str, gravity=(0.0, 0.0, -9.81), source: str = "<builder>"):
         self.name = str(name)
         self.source = source
-        self.gravity = tuple(_finite(g, f"gravity[{i}]", source) for i, g in enumerate(gravity)) \
-            if len(tuple(gravity)) == 3 else self._err("gravity", "must have 3 components")
+        try:
+            gravity = tuple(gravity)
+        except TypeError:
+            raise ModelError(f"gravity must be 3 numbers (m/s^2), got {gravity!r}", "gravity", source) from None
+        if len(gravity) != 3:
+            raise ModelError(f"gravity must have 3 components, got {len(gravity)}", "gravity", source)
+        self.gravity = tuple(_finite(g, f"gravity[{i}]", source) for i, g in enumerate(gravity))
         self._frames: list[Frame] = []
         self._frame_names = {WORLD}
         self._configs: list[tuple[str, str]] = []  # (name, kind) in declaration order
@@ -334,6 +345,8 @@ class ModelBuilder:
             ``"const"`` frame: ``g = Trans(xyz) Rot(R)``.
         """
         key = f"frames.{name}"
+        if name == WORLD:
+            self._err(key, "'world' is the root frame's reserved name")
         self._new_name(key, name)
         if parent not in self._frame_names:
             self._err(f"{key}.parent", f"unknown parent frame {parent!r} (frames must be "
@@ -364,8 +377,9 @@ class ModelBuilder:
                 self._configs.append((config, "kinematic" if kinematic else "dynamic"))
                 self._config_kind[config] = "kinematic" if kinematic else "dynamic"
                 self._config_frame[config] = name
-            frame = Frame(name, parent, kind, value=_finite(value, f"{key}.value", self.source),
-                          config=config)
+            # a driven frame's value is its configuration: store 0 so equal models hash equal
+            frame = Frame(name, parent, kind, value=0.0 if config is not None else
+                          _finite(value, f"{key}.value", self.source), config=config)
         self._frames.append(frame)
         self._frame_names.add(name)
         return self
@@ -376,7 +390,9 @@ class ModelBuilder:
         about the centre of mass (3x3, or 3 principal values, or None for a point mass)."""
         key = f"bodies.{name}"
         self._new_name(key, name)
-        if frame not in self._frame_names or frame == WORLD:
+        if frame == WORLD:
+            self._err(f"{key}.frame", "a body cannot be attached to the fixed world frame")
+        if frame not in self._frame_names:
             self._err(f"{key}.frame", f"unknown frame {frame!r}")
         m = _finite(mass, f"{key}.mass", self.source, nonneg=True)
         if inertia is None:
