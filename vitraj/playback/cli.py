@@ -4,7 +4,7 @@
 
     vitraj play RESULT --stand STAND (--port DEV | --simulate)
                 [--closed-loop] [--dry-run] [--out DIR] [--quiet]
-                [--rate HZ] [--no-rerun] [--no-plot]
+                [--rate HZ] [--no-rerun] [--no-plot] [--rt-priority N]
 
 ``--simulate`` plays on the simulated stand (a separate process on a pty,
 same serial path as a real port).  ``--dry-run`` runs the preflight and
@@ -49,6 +49,8 @@ def build_parser(prog: str = "vitraj play") -> argparse.ArgumentParser:
     ap.add_argument("--rate", type=float, help="command rate, Hz (default: the stand's)")
     ap.add_argument("--no-rerun", action="store_true", help="do not write playback.rrd")
     ap.add_argument("--no-plot", action="store_true", help="do not write playback.png")
+    ap.add_argument("--rt-priority", type=int, metavar="N",
+                    help="run the real-time loop under SCHED_FIFO priority N, if permitted")
     return ap
 
 
@@ -85,7 +87,8 @@ def play_main(argv: list[str] | None = None) -> int:
     else:
         port = a.port
     try:
-        oc = play(result, stand, port, out, rate=a.rate, closed_loop=a.closed_loop, log=say)
+        oc = play(result, stand, port, out, rate=a.rate, closed_loop=a.closed_loop, log=say,
+                  rt_priority=a.rt_priority)
     finally:
         if sim is not None:
             sim.stop()

@@ -112,7 +112,9 @@ class CorrectionLimiter:
         a = np.zeros_like(x)
         a[1:-1] = np.diff(x, 2, axis=0) / self.h**2
         self.hv = np.maximum(stand.velocity_max - np.abs(v), 0.0)
-        self.ha = np.maximum(stand.acceleration_max - np.abs(a) - np.abs(np.roll(a, -1, 0)), 0.0)
+        # vy_j - vy_{j-1} adds to the second difference of the stream centred at j-1
+        a_prev = np.vstack([a[:1], a[:-1]])
+        self.ha = np.maximum(stand.acceleration_max - np.abs(a_prev), 0.0)
         self.pmin, self.pmax = stand.position_min, stand.position_max
         self.y = np.zeros(x.shape[1])
         self.vy = np.zeros(x.shape[1])

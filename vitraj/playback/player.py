@@ -29,6 +29,8 @@ Exit statuses: ``completed``, ``refused`` (preflight), ``aborted`` (fault),
 
 from __future__ import annotations
 
+import gc
+import os
 import signal
 import threading
 import time
@@ -125,7 +127,8 @@ def _command(link: StandLink, kind: str, tries: int = 2, timeout: float = 0.25) 
 def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
          rate: float | None = None, closed_loop: bool = False,
          estimator: Estimator | None = None, log=None,
-         sensor_names: list[str] | None = None) -> PlaybackOutcome:
+         sensor_names: list[str] | None = None,
+         rt_priority: int | None = None) -> PlaybackOutcome:
     """Play ``result`` on the stand at ``port``, recording into ``out_dir``.
 
     Parameters
@@ -147,6 +150,10 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
     sensor_names : list of str, optional
         Names of the stand's extra feedback values (default: the simulator's
         pendulum names from the stand file).
+    rt_priority : int, optional
+        Run the loop under ``SCHED_FIFO`` with this priority (1-99) if the
+        OS permits (recorded as an event either way); the garbage collector
+        is always paused during the loop.
 
     Returns
     -------
@@ -165,6 +172,8 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
     rate = stand.command_rate if rate is None else float(rate)
     if sensor_names is None:
         sensor_names = [p.name for p in stand.simulator.pendulums]
+    old_sched = None
+    gc_was_enabled = gc.isenabled()
     # -- 1. preflight: nothing is opened or sent before this passes --------
     try:
         seq = prepare_sequence(result, stand, rate)
@@ -219,6 +228,11 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
 
         # -- 3. real-time loop ---------------------------------------------
         loop = RateLoop(rate, stand.max_consecutive_misses)
+        if rt_priority is not None:
+            old_sched = _set_fifo(rt_priority, rec)
+        gc.collect()
+        gc_was_enabled = gc.isenabled()
+        gc.disable()
         t0 = loop.start(time.monotonic() + 0.005)
         rec.header(axis_names=stand.axis_names, drives=stand.drives, sensor_names=sensor_names,
                    h=plan.h, rate=rate, n_ticks=plan.n_ticks, play_start=plan.play_start,
@@ -287,6 +301,10 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
         outcome.status, outcome.reason = "aborted", f"internal error: {type(e).__name__}: {e}"
     finally:
         old_int = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+        if gc_was_enabled:
+            gc.enable()
+        if old_sched is not None:
+            _restore_sched(old_sched)
         try:
             if outcome.status != "completed" or outcome.reason:
                 rec.event("fault", status=outcome.status, reason=outcome.reason,
@@ -327,3 +345,22 @@ def _shutdown(link: StandLink | None, rec: Recorder, outcome: PlaybackOutcome,
         rec.event("shutdown", cmd=kind, acked=acked)
         ok = ok and acked
     return ok
+
+
+def _set_fifo(priority: int, rec: Recorder):
+    """Switch the calling thread to SCHED_FIFO; return the old policy or None."""
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (OSError, AttributeError, ValueError) as e:
+        rec.event("rt_priority", ok=False, error=str(e))
+        return None
+    rec.event("rt_priority", ok=True, priority=int(priority))
+    return old
+
+
+def _restore_sched(old) -> None:
+    try:
+        os.sched_setscheduler(0, old[0], old[1])
+    except (OSError, AttributeError, ValueError):
+        pass

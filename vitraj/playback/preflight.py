@@ -242,8 +242,11 @@ def quintic(p0, v0, a0, p1, v1, a1, T: float, s: np.ndarray) -> np.ndarray:
 
 
 def ramp(p0, v0, a0, p1, v1, a1, h: float, stand: Stand,
-         min_duration: float = 0.1) -> np.ndarray:
+         min_duration: float = 0.1, max_duration: float = 120.0) -> np.ndarray:
     """Shortest quintic ramp (on the command grid) within ``ramp_margin`` of the limits.
+
+    The margin is relaxed up to the full limit where the boundary velocity or
+    acceleration (taken from the optimized sequence) is itself larger.
 
     Parameters
     ----------
@@ -252,8 +255,8 @@ def ramp(p0, v0, a0, p1, v1, a1, h: float, stand: Stand,
     h : float
         Command period, s.
     stand : Stand
-    min_duration : float
-        Shortest ramp, s.
+    min_duration, max_duration : float
+        Shortest and longest ramp, s.
 
     Returns
     -------
@@ -269,11 +272,16 @@ def ramp(p0, v0, a0, p1, v1, a1, h: float, stand: Stand,
     """
     f = stand.ramp_margin
     d = np.abs(np.asarray(p1, float) - np.asarray(p0, float))
-    vm, am = f * stand.velocity_max, f * stand.acceleration_max
+    # the ramp may use a fraction f of each limit, or more where a boundary
+    # state (from the already-checked sequence) itself needs more
+    vb = np.maximum(np.abs(np.asarray(v0, float)), np.abs(np.asarray(v1, float)))
+    ab = np.maximum(np.abs(np.asarray(a0, float)), np.abs(np.asarray(a1, float)))
+    vm = np.minimum(np.maximum(f * stand.velocity_max, vb), stand.velocity_max)
+    am = np.minimum(np.maximum(f * stand.acceleration_max, ab), stand.acceleration_max)
     T = max(min_duration, float(np.max(1.875 * d / vm)),
             float(np.max(np.sqrt(5.7735 * d / am))))
     T = np.ceil(T / h) * h
-    for _ in range(60):
+    while T <= max_duration:
         n = int(round(T / h))
         s = np.arange(1, n + 1) * h
         x = quintic(p0, v0, a0, p1, v1, a1, T, s)
@@ -287,7 +295,7 @@ def ramp(p0, v0, a0, p1, v1, a1, h: float, stand: Stand,
         if ok:
             return x
         T = np.ceil(1.25 * T / h) * h
-    raise PreflightError(f"no ramp within {f:g} of the limits from {np.round(p0, 5)} "
+    raise PreflightError(f"no ramp of at most {max_duration:g} s within {f:g} of the limits from {np.round(p0, 5)} "
                          f"to {np.round(p1, 5)} (check positions against the limits)")
 
 

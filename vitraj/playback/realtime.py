@@ -9,7 +9,9 @@ its wake-up time minus its deadline (>= 0 s).  A tick whose lateness exceeds
 overdue ones back to back until it is on schedule again.
 
 Waiting sleeps until ``spin`` seconds before the deadline, then busy-waits,
-trading a little CPU for sub-millisecond wake-up precision.
+trading CPU for wake-up precision: ``time.sleep`` can overshoot by a
+millisecond or more on a loaded or virtualized machine.  The default spin,
+``min(1 ms, period / 4)``, costs up to a quarter of one core.
 """
 
 from __future__ import annotations
@@ -84,8 +86,8 @@ class RateLoop:
         Consecutive misses that raise :class:`DeadlineMissError`.
     miss_threshold : float, optional
         Lateness (s) above which a tick is a miss (default one period).
-    spin : float
-        Busy-wait window before each deadline, s.
+    spin : float, optional
+        Busy-wait window before each deadline, s (default ``min(1e-3, period / 4)``).
 
     Examples
     --------
@@ -96,12 +98,12 @@ class RateLoop:
     """
 
     def __init__(self, rate: float, max_consecutive: int = 5,
-                 miss_threshold: float | None = None, spin: float = 2e-4):
+                 miss_threshold: float | None = None, spin: float | None = None):
         self.rate = float(rate)
         self.period = 1.0 / self.rate
         self.max_consecutive = int(max_consecutive)
         self.miss_threshold = self.period if miss_threshold is None else float(miss_threshold)
-        self.spin = float(spin)
+        self.spin = min(1e-3, self.period / 4) if spin is None else float(spin)
         self.t0 = 0.0
         self.lateness: list[float] = []
         self.misses = 0

@@ -187,7 +187,7 @@ def recording_to_npz(jsonl_path, npz_path=None) -> Path:
         events=np.array(json.dumps(rec["event"])),
         stats=np.array(json.dumps((rec["end"] or {}).get("stats"))),
     )
-    if cmd and "xhat" in cmd[0]:
+    if any("xhat" in r for r in cmd):
         rows = [r for r in cmd if "xhat" in r]
         a["cl_tick"] = np.array([r["tick"] for r in rows], dtype=np.int64)
         a["cl_xhat"] = np.array([r["xhat"] for r in rows], dtype=float)

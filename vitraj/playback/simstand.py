@@ -22,8 +22,8 @@ the stand's firmware on the master side, speaking the protocol of
   marionette dynamics, not the vitraj model):
   ``theta'' = -(g sin theta + x'' cos theta + 2 L' theta') / L - c theta'``.
 
-Fault injection (for tests): ``--fault KIND@N`` triggers after the N-th
-set-point received while enabled.  Kinds: ``silent`` (keep obeying, stop
+Fault injection (for tests): ``--fault KIND@N`` starts once the N-th
+set-point received while enabled has been answered.  Kinds: ``silent`` (keep obeying, stop
 answering), ``garbage`` (answer with corrupted frames and noise), ``vanish``
 (close the pty: the port disappears; the firmware keeps running),
 ``stall`` (axis 0 stops moving).
@@ -164,7 +164,6 @@ class Firmware:
                     self.r = clamped
                     self.tick = tick
                     self.n_setpoints += 1
-                    self._check_faults()
                 out.append(self.feedback())
             elif k in ("Q", "H"):
                 self.emit("rx", kind=k, seq=fr.seq)
@@ -191,6 +190,7 @@ class Firmware:
                 out.append(self.ack(fr))
             else:
                 out.append(self.ack(fr, False, f"unknown message {k!r}"))
+        self._check_faults()  # faults start after the replies to this batch
         return out
 
     def _check_faults(self) -> None:
@@ -254,8 +254,13 @@ def _corrupt(frame: bytes, rng: random.Random) -> bytes:
 
 
 def run(stand: Stand, log_path: str | None, faults: dict, parent_pid: int | None,
-        linger: float, max_lifetime: float, seed: int = 0) -> int:
+        linger: float, max_lifetime: float, seed: int = 0, rt_priority: int | None = None) -> int:
     """Run the firmware until SIGTERM (or parent death + linger, or max lifetime)."""
+    if rt_priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        except (OSError, AttributeError):
+            pass
     log = open(log_path, "a", buffering=1) if log_path else None
     fw = Firmware(stand, log, faults)
     master, slave, name = _open_pty()
@@ -296,19 +301,20 @@ def run(stand: Stand, log_path: str | None, faults: dict, parent_pid: int | None
                 data = b""  # no slave open at the moment
                 time.sleep(0.001)
             if data:
+                active = set(fw.active)
                 replies = fw.handle(data, now)
-                if "vanish" in fw.active and master >= 0:
-                    os.close(master)
-                    os.close(slave)
-                    master = -1
-                    fw.emit("vanished")
-                if master >= 0 and "silent" not in fw.active:
-                    out = b"".join(_corrupt(r, rng) if "garbage" in fw.active else r
+                if master >= 0 and "silent" not in active:
+                    out = b"".join(_corrupt(r, rng) if "garbage" in active else r
                                    for r in replies)
                     try:
                         os.write(master, out)
                     except (BlockingIOError, OSError):
                         tx_dropped += 1
+                if "vanish" in fw.active and master >= 0:
+                    os.close(master)
+                    os.close(slave)
+                    master = -1
+                    fw.emit("vanished")
         if now >= next_phys:
             n = min(int((now - next_phys) / dt) + 1, 50)
             for _ in range(n):
@@ -354,9 +360,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parent-pid", type=int, help="exit LINGER s after this process dies")
     ap.add_argument("--linger", type=float, default=1.0)
     ap.add_argument("--max-lifetime", type=float, default=600.0)
+    ap.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority, if permitted")
     a = ap.parse_args(argv)
     return run(load_stand(a.stand), a.log, _parse_faults(a.fault), a.parent_pid,
-               a.linger, a.max_lifetime)
+               a.linger, a.max_lifetime, rt_priority=a.rt_priority)
 
 
 class SimulatedStand:
@@ -375,6 +382,8 @@ class SimulatedStand:
     linger : float
     max_lifetime : float
         Safety limit on the simulator's life, s.
+    rt_priority : int, optional
+        Run the firmware under ``SCHED_FIFO`` with this priority, if permitted.
 
     Attributes
     ----------
@@ -383,7 +392,8 @@ class SimulatedStand:
     """
 
     def __init__(self, stand_path, log_path=None, faults=(), parent_pid=None,
-                 linger: float = 1.0, max_lifetime: float = 600.0):
+                 linger: float = 1.0, max_lifetime: float = 600.0,
+                 rt_priority: int | None = None):
         self.stand_path = str(stand_path)
         self.log_path = str(log_path) if log_path else None
         self.args = [sys.executable, "-m", "vitraj.playback.simstand", self.stand_path,
@@ -394,6 +404,8 @@ class SimulatedStand:
             self.args += ["--fault", f]
         if parent_pid is not None:
             self.args += ["--parent-pid", str(parent_pid)]
+        if rt_priority is not None:
+            self.args += ["--rt-priority", str(rt_priority)]
         self.proc: subprocess.Popen | None = None
         self.port: str | None = None
 

@@ -22,7 +22,7 @@ CONFIG = ["x1", "L1", "x2", "L2", "theta1", "theta2"]
 _SHAPE = {"x1": (0.0, 0.10, 2), "L1": (0.6, 0.08, 1), "x2": (0.0, -0.08, 2), "L2": (0.6, 0.06, 1)}
 
 
-def synthetic_q(duration: float, dt: float, scale: float = 1.0):
+def synthetic_q(duration: float, dt: float, scale: float = 1.0, shapes: dict | None = None):
     """Times and configurations of the synthetic motion.
 
     Parameters
@@ -33,6 +33,8 @@ def synthetic_q(duration: float, dt: float, scale: float = 1.0):
         Step, s.
     scale : float
         Multiplies the amplitudes (``scale > 1`` to provoke limit violations).
+    shapes : dict, optional
+        ``{name: (c, A, m)}`` overriding the default shape of a kinematic value.
 
     Returns
     -------
@@ -42,8 +44,9 @@ def synthetic_q(duration: float, dt: float, scale: float = 1.0):
     n = int(round(duration / dt))
     t = np.arange(n + 1) * dt
     cols = []
+    shape = {**_SHAPE, **(shapes or {})}
     for name in KINEMATIC:
-        c, a, m = _SHAPE[name]
+        c, a, m = shape[name]
         cols.append(c + scale * a * np.sin(np.pi * m * t / duration) ** 2)
     x1, x2 = cols[0], cols[2]
     # plausible angles: the string lags the carriage acceleration
@@ -53,31 +56,31 @@ def synthetic_q(duration: float, dt: float, scale: float = 1.0):
 
 
 def write_synthetic_result(path, duration: float = 1.5, dt: float = 0.01, scale: float = 1.0,
-                           gains: float | None = None) -> Path:
+                           gains: float | None = None, shapes: dict | None = None) -> Path:
     """Write a synthetic ``result.npz``.
 
     Parameters
     ----------
     path : str or pathlib.Path
-    duration, dt, scale
+    duration, dt, scale, shapes
         See :func:`synthetic_q`.
     gains : float, optional
         If given, add closed-loop data: states = all configurations,
         ``X = q``, ``U_k = q^K_{k+1}``, and ``K_k`` with ``gains`` on the
-        kinematic diagonal and ``gains / 10`` coupling each angle to its
+        kinematic diagonal and ``gains / 30`` coupling each angle to its
         string's carriage.
 
     Returns
     -------
     pathlib.Path
     """
-    t, q = synthetic_q(duration, dt, scale)
+    t, q = synthetic_q(duration, dt, scale, shapes)
     extra = {}
     if gains is not None:
         n = len(t) - 1
         K = np.zeros((n, 4, 6))
         for i in range(4):
             K[:, i, i] = gains
-        K[:, 0, 4] = K[:, 2, 5] = gains / 10
+        K[:, 0, 4] = K[:, 2, 5] = gains / 30
         extra = dict(X=q, U=q[1:, :4], K=K, state_names=CONFIG, input_names=KINEMATIC)
     return save_result(path, t, q, CONFIG, KINEMATIC, **extra)

@@ -1,0 +1,117 @@
+"""Preflight: limit check report, resampling, ramps."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vitraj.playback.preflight import (PHASE_PLAY, PHASE_RAMP_IN, PHASE_RAMP_OUT, PreflightError,
+                                       build_plan, check_limits, prepare_sequence, quintic)
+from vitraj.playback.result import load_result
+from vitraj.playback.stand import load_stand
+from vitraj.playback.synthetic import write_synthetic_result
+
+BENCH = Path(__file__).resolve().parents[1] / "models" / "stand_bench.toml"
+
+
+@pytest.fixture(scope="module")
+def stand():
+    return load_stand(BENCH)
+
+
+def result(tmp_path, **kw):
+    return load_result(write_synthetic_result(tmp_path / "r.npz", **kw))
+
+
+def test_over_velocity_refused_with_first_violations(tmp_path, stand):
+    # x1 = -0.17 + 0.35 sin^2(pi t / 1.5): peak speed 0.733 m/s > 0.6, peak acceleration
+    # 3.07 m/s^2 < 6 and positions within limits: only the velocity limit is violated
+    r = result(tmp_path, duration=1.5, shapes={"x1": (-0.17, 0.35, 1)})
+    with pytest.raises(PreflightError) as e:
+        prepare_sequence(r, stand)
+    v = e.value.violations
+    assert v, "violations must be listed"
+    first = v[0]
+    assert first.where == "optimizer sequence"
+    assert (first.axis, first.drives, first.kind) == ("carriage_1", "x1", "velocity")
+    assert abs(first.value) > 0.6 and first.limit == 0.6
+    # the first reported violation is the earliest in time
+    assert first.time == min(x.time for x in v)
+    assert {x.kind for x in v} == {"velocity"} and {x.axis for x in v} == {"carriage_1"}
+    # and it is exactly where the finite-difference speed first exceeds the limit
+    x1 = r.q[:, 0]
+    j = int(np.argmax(np.abs(np.diff(x1)) / r.dt > 0.6)) + 1
+    assert first.index == j and first.time == pytest.approx(r.t[j])
+    msg = str(e.value)
+    assert "axis carriage_1 (x1) velocity" in msg and "limit 0.6 m/s" in msg
+
+
+def test_check_limits_position_and_acceleration(stand):
+    h = 0.01
+    x = np.tile([0.0, 0.6, 0.0, 0.6], (5, 1))
+    x[3, 3] = 0.95  # above L2 max 0.9, and a big second difference
+    viol = check_limits(x, h, stand, where="t")
+    kinds = {(v.axis, v.kind, v.index) for v in viol}
+    assert ("winch_2", "position", 3) in kinds
+    assert ("winch_2", "velocity", 3) in kinds       # 35 m/s step
+    assert ("winch_2", "acceleration", 3) in kinds
+    assert all(v.axis == "winch_2" for v in viol)
+    assert check_limits(x[:3], h, stand) == []
+
+
+def test_resampling_to_command_rate(tmp_path, stand):
+    r = result(tmp_path, duration=1.2, dt=0.02)
+    seq = prepare_sequence(r, stand, rate=250.0)
+    assert seq.h == pytest.approx(0.004)
+    assert len(seq.x) == 301
+    # the spline passes through the optimizer's samples (every 5th tick)
+    np.testing.assert_allclose(seq.x[::5], r.kinematic(stand.drives), atol=1e-12)
+    # in between it is close to the analytic motion (x1 = 0.1 sin^2(2 pi t / T))
+    t = seq.t
+    np.testing.assert_allclose(seq.x[:, 0], 0.1 * np.sin(2 * np.pi * t / 1.2) ** 2, atol=2e-4)
+
+
+def test_quintic_boundary_conditions():
+    T = 0.7
+    s = np.linspace(0, T, 7001)
+    x = quintic([0.1], [0.2], [-1.0], [0.5], [-0.1], [2.0], T, s)[:, 0]
+    poly = np.polynomial.Polynomial.fit(s, x, 5)
+    v, a = poly.deriv(1), poly.deriv(2)
+    assert x[0] == pytest.approx(0.1, abs=1e-12) and x[-1] == pytest.approx(0.5, abs=1e-12)
+    assert v(0) == pytest.approx(0.2, abs=1e-8) and v(T) == pytest.approx(-0.1, abs=1e-8)
+    assert a(0) == pytest.approx(-1.0, abs=1e-6) and a(T) == pytest.approx(2.0, abs=1e-6)
+
+
+def test_plan_ramps_from_present_to_home_within_margin(tmp_path, stand):
+    r = result(tmp_path, duration=1.5)
+    seq = prepare_sequence(r, stand)
+    present = np.array([0.2, 0.35, -0.2, 0.85])  # far from the first set-point
+    plan = build_plan(seq, stand, present)
+    h = plan.h
+    assert np.all(plan.x[0] == present)
+    np.testing.assert_allclose(plan.x[-1], [0.0, 0.6, 0.0, 0.6], atol=1e-12)  # homes
+    ps = plan.play_start
+    np.testing.assert_array_equal(plan.x[ps:ps + len(seq.x)], seq.x)
+    assert set(plan.phase[:ps]) == {PHASE_RAMP_IN}
+    assert set(plan.phase[ps:ps + len(seq.x)]) == {PHASE_PLAY}
+    assert set(plan.phase[ps + len(seq.x):]) == {PHASE_RAMP_OUT}
+    rin = np.vstack([present, plan.x[:ps + 1]])
+    assert np.max(np.abs(np.diff(rin, axis=0)) / h / stand.velocity_max) <= stand.ramp_margin + 1e-6
+    assert np.max(np.abs(np.diff(rin, 2, axis=0)) / h**2 / stand.acceleration_max) <= 1.0
+    assert check_limits(plan.x, h, stand) == []
+    assert plan.t_result[ps] == r.t[0]
+
+
+def test_plan_refuses_present_position_outside_limits(tmp_path, stand):
+    seq = prepare_sequence(result(tmp_path, duration=1.5), stand)
+    with pytest.raises(PreflightError, match="winch_1 .* outside its limits"):
+        build_plan(seq, stand, np.array([0.0, 0.95, 0.0, 0.6]))
+
+
+def test_stand_and_result_variables_must_match(tmp_path, stand):
+    from vitraj.playback.result import save_result
+    t = np.arange(11) * 0.1
+    q = np.zeros((11, 3)) + [0.0, 0.6, 0.0]
+    r = load_result(save_result(tmp_path / "r3.npz", t, q, ["x1", "L1", "x9"], ["x1", "L1", "x9"]))
+    with pytest.raises(PreflightError, match=r"stand axes drive \['x2', 'L2'\]"):
+        prepare_sequence(r, stand)

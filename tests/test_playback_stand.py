@@ -1,0 +1,77 @@
+"""Stand file: schema validation with clear errors, unit conversion."""
+
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vitraj.playback.stand import StandFileError, load_stand, parse_stand
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "models" / "stand_bench.toml"
+
+
+def bench_data():
+    with open(BENCH, "rb") as f:
+        return tomllib.load(f)
+
+
+def test_bench_stand_loads_with_expected_values():
+    s = load_stand(BENCH)
+    assert s.n_axes == 4
+    assert s.drives == ["x1", "L1", "x2", "L2"]
+    assert s.command_rate == 100.0
+    # carriage: 5 * 4096 / (pi * 0.02) counts per metre
+    assert s.counts_per_metre[0] == pytest.approx(5 * 4096 / (math.pi * 0.02))
+    # winch has sign -1
+    assert s.counts_per_metre[1] == pytest.approx(-10 * 4096 / (math.pi * 0.03))
+    assert s.simulator.initial["winch_1"] == 0.55
+    assert [p.name for p in s.simulator.pendulums] == ["theta1", "theta2"]
+
+
+def test_counts_conversion_offset_sign_and_roundtrip():
+    s = load_stand(BENCH)
+    x = np.array([0.1, 0.6, -0.2, 0.85])
+    c = s.to_counts(x)
+    # x1 = 0.1 with offset -0.3 -> 0.4 m of belt
+    assert c[0] == round(0.4 * 5 * 4096 / (math.pi * 0.02))
+    # L1 = 0.6 with offset 1.0 and sign -1 -> +0.4 m wound in -> positive counts
+    assert c[1] == round(0.4 * 10 * 4096 / (math.pi * 0.03))
+    back = s.to_metres(c)
+    resolution = 1 / np.abs(s.counts_per_metre)
+    assert np.all(np.abs(back - x) <= 0.5 * resolution + 1e-15)
+
+
+@pytest.mark.parametrize("edit, key, reason", [
+    (lambda d: d["stand"].pop("command_rate"), "stand.command_rate", "missing"),
+    (lambda d: d["stand"].update(comand_rate=5), "stand.comand_rate", "unknown key"),
+    (lambda d: d["axis"][1].update(sign=2), "axis[1].sign", "+1 or -1"),
+    (lambda d: d["axis"][2].update(velocity_max=-1.0), "axis[2].velocity_max", "> 0"),
+    (lambda d: d["axis"][0].update(position_max=-0.3), "axis[0].position_max", "> position_min"),
+    (lambda d: d["axis"][3].update(drives="x1"), "axis[3].drives", "duplicate"),
+    (lambda d: d["axis"][0].update(encoder_counts=4096.5), "axis[0].encoder_counts", "integer"),
+    (lambda d: d["axis"][0].update(home=0.9), "axis[0].home", "outside"),
+    (lambda d: d["simulator"]["initial"].update(winch_9=0.5), "simulator.initial.winch_9", "no axis"),
+    (lambda d: d["stand"].update(watchdog_timeout=0.005), "stand.watchdog_timeout", "two command periods"),
+    (lambda d: d.pop("axis"), "axis", "at least one"),
+])
+def test_schema_errors_name_file_key_and_reason(edit, key, reason):
+    d = bench_data()
+    edit(d)
+    with pytest.raises(StandFileError) as e:
+        parse_stand(d, "lab/stand_x.toml")
+    msg = str(e.value)
+    assert msg.startswith("lab/stand_x.toml: ")
+    assert f": {key}: " in msg
+    assert reason in msg
+
+
+def test_missing_and_invalid_toml_files(tmp_path):
+    with pytest.raises(StandFileError, match="not found"):
+        load_stand(tmp_path / "nope.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[stand\nname=1")
+    with pytest.raises(StandFileError, match=r"bad\.toml: <toml>: invalid TOML"):
+        load_stand(bad)
