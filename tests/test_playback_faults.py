@@ -154,3 +154,22 @@ def test_watchdog_stops_motors_when_host_dies(tmp_path):
     assert rec["end"] is None
     z = np.load(recording_to_npz(out / "recording.jsonl", tmp_path / "crashed.npz"))
     assert str(z["status"]) == "incomplete" and len(z["cmd_tick"]) == len(ticks)
+
+
+def test_host_too_slow_aborts_on_consecutive_deadline_misses(tmp_path):
+    def slow_estimator(m):  # takes 2.5 command periods each optimizer step
+        time.sleep(0.025)
+        return m.x_nominal
+
+    stand, r, oc, ev, summary = run_on_sim(tmp_path, result_kw={"gains": 0.1}, closed_loop=True,
+                                           estimator=slow_estimator)
+    assert oc.status == "aborted"
+    assert oc.reason.startswith("real-time: 5 consecutive deadline misses")
+    k = stand.max_consecutive_misses
+    assert oc.stats.max_consecutive_misses == k and oc.stats.misses >= k
+    play_start = oc.plan.play_start
+    # the misses start with the first optimizer step, k ticks later the loop aborts
+    assert oc.ticks_sent == play_start + k
+    assert received_kinds(ev)[-2:] == ["X", "D"] and oc.safe
+    assert_stand_at_rest(summary, ev)
+    assert_recording_intact(oc, ev)

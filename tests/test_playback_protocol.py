@@ -15,7 +15,7 @@ def test_encode_exact_bytes():
 
 
 def test_roundtrip_feedback_in_arbitrary_chunks():
-    stream = (P.encode_feedback(1, 10, "E", 4, [1, -2, 3], [0.25])
+    stream = (P.encode_feedback(1, 33, 10, "E", 4, [1, -2, 3], [0.25])
               + P.encode(2, "A", 9, "D", 0))
     parser = P.FrameParser()
     frames = []
@@ -23,7 +23,8 @@ def test_roundtrip_feedback_in_arbitrary_chunks():
         frames += parser.feed(stream[i:i + 1])
     assert [f.kind for f in frames] == ["F", "A"]
     fb = P.parse_feedback(frames[0])
-    assert (fb.tick, fb.state, fb.flags, fb.counts, fb.sensors) == (10, "E", 4, (1, -2, 3), (0.25,))
+    assert (fb.ack, fb.tick, fb.state, fb.flags, fb.counts, fb.sensors) == (33, 10, "E", 4, (1, -2, 3),
+                                                                            (0.25,))
     assert frames[1].fields == ("9", "D", "0")
     assert parser.bad_frames == 0 and parser.garbage_bytes == 0
 
@@ -50,8 +51,8 @@ def test_garbage_and_bad_checksum_are_rejected_and_resynced():
 
 
 def test_parse_feedback_rejects_inconsistent_fields():
-    fr = P.Frame(1, "F", ("3", "E", "0", "3", "1", "2"))  # says 3 positions, has 2
+    fr = P.Frame(1, "F", ("0", "3", "E", "0", "3", "1", "2"))  # says 3 positions, has 2
     with pytest.raises(P.ProtocolError):
         P.parse_feedback(fr)
     with pytest.raises(P.ProtocolError):
-        P.parse_feedback(P.Frame(1, "F", ("3", "Z", "0", "1", "1")))
+        P.parse_feedback(P.Frame(1, "F", ("0", "3", "Z", "0", "1", "1")))

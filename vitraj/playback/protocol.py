@@ -24,21 +24,23 @@ Host -> stand
 ``S,<tick>,<c1>,...,<cn>``   set-point for tick ``tick`` (all n axes), reply F
 ``E``                        enable (only from DISABLED), reply A or N
 ``D``                        disable (from any state; clears STOPPED), reply A
-``X``                        stop: hold present position, latch STOPPED, reply A
+``X``                        stop: hold present position (latch STOPPED if enabled), reply A
 ``H``                        heartbeat: feeds the watchdog, reply F
 ``Q``                        status request, reply F
 ==========================  ====================================================
 
 Stand -> host
 -------------
-=====================================================  ==========================
-``F,<tick>,<state>,<flags>,<n>,<p1>..<pn>[,<s>...]``   feedback: last applied tick
-                                                       (-1 if none), state,
-                                                       flags, n measured positions
-                                                       (counts), then sensors
-``A,<seq>,<state>,<flags>``                            acknowledge host frame seq
-``N,<seq>,<reason>``                                   refuse host frame seq
-=====================================================  ==========================
+===========================================================  ==========================
+``F,<seq>,<tick>,<state>,<flags>,<n>,<p1>..<pn>[,<s>...]``   feedback answering host
+                                                             frame seq: last applied
+                                                             tick (-1 if none), state,
+                                                             flags, n measured
+                                                             positions (counts), then
+                                                             sensors
+``A,<seq>,<state>,<flags>``                                  acknowledge host frame seq
+``N,<seq>,<reason>``                                         refuse host frame seq
+===========================================================  ==========================
 
 States: ``D`` disabled (motors unpowered, set-points ignored), ``E`` enabled
 (tracking set-points), ``S`` stopped (motors hold position; latched until
@@ -107,11 +109,11 @@ def encode_setpoint(seq: int, tick: int, counts) -> bytes:
     return encode(seq, "S", tick, *(int(c) for c in counts))
 
 
-def encode_feedback(seq: int, tick: int, state: str, flags: int, counts,
+def encode_feedback(seq: int, ack: int, tick: int, state: str, flags: int, counts,
                     sensors=()) -> bytes:
-    """Encode an ``F`` frame (stand side)."""
+    """Encode an ``F`` frame (stand side) answering host frame ``ack``."""
     c = [int(x) for x in counts]
-    return encode(seq, "F", tick, state, flags, len(c), *c,
+    return encode(seq, "F", ack, tick, state, flags, len(c), *c,
                   *(f"{float(s):.7g}" for s in sensors))
 
 
@@ -214,6 +216,8 @@ class Feedback:
     Attributes
     ----------
     seq : int
+    ack : int
+        Sequence number of the host frame this feedback answers.
     tick : int
         Last set-point tick applied by the stand (-1 if none).
     state : str
@@ -227,6 +231,7 @@ class Feedback:
     """
 
     seq: int
+    ack: int
     tick: int
     state: str
     flags: int
@@ -246,11 +251,11 @@ def parse_feedback(frame: Frame) -> Feedback:
         raise ProtocolError(f"not a feedback frame: {frame.kind!r}")
     f = frame.fields
     try:
-        tick, state, flags, n = int(f[0]), f[1], int(f[2]), int(f[3])
-        counts = tuple(int(x) for x in f[4:4 + n])
-        sensors = tuple(float(x) for x in f[4 + n:])
+        ack, tick, state, flags, n = int(f[0]), int(f[1]), f[2], int(f[3]), int(f[4])
+        counts = tuple(int(x) for x in f[5:5 + n])
+        sensors = tuple(float(x) for x in f[5 + n:])
     except (ValueError, IndexError) as e:
         raise ProtocolError(f"bad feedback fields {f!r}: {e}") from None
     if state not in _STATES or len(counts) != n:
         raise ProtocolError(f"bad feedback fields {f!r}")
-    return Feedback(frame.seq, tick, state, flags, counts, sensors)
+    return Feedback(frame.seq, ack, tick, state, flags, counts, sensors)

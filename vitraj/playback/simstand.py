@@ -118,9 +118,9 @@ class Firmware:
             self.state = new
 
     # ---- protocol ----------------------------------------------------------
-    def feedback(self) -> bytes:
-        """Encode the present feedback frame."""
-        fr = P.encode_feedback(self.seq, self.tick, self.state, self.flags,
+    def feedback(self, ack: int) -> bytes:
+        """Encode the present feedback frame, answering host frame ``ack``."""
+        fr = P.encode_feedback(self.seq, ack, self.tick, self.state, self.flags,
                                self.stand.to_counts(self.p), self.theta)
         self.seq = (self.seq + 1) & 0xFFFF
         self.flags &= P.FLAG_WATCHDOG  # transient flags are reported once
@@ -164,10 +164,10 @@ class Firmware:
                     self.r = clamped
                     self.tick = tick
                     self.n_setpoints += 1
-                out.append(self.feedback())
+                out.append(self.feedback(fr.seq))
             elif k in ("Q", "H"):
                 self.emit("rx", kind=k, seq=fr.seq)
-                out.append(self.feedback())
+                out.append(self.feedback(fr.seq))
             elif k == "E":
                 self.emit("rx", kind=k, seq=fr.seq)
                 if self.state == P.STATE_DISABLED:

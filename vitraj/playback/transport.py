@@ -126,8 +126,8 @@ class StandLink:
                 on_frame=None) -> P.Frame:
         """Send a message and wait for its reply.
 
-        ``A``/``N`` replies are matched by the echoed sequence number; for
-        ``Q`` and ``H`` the reply is the next ``F`` frame.
+        The reply (``A``, ``N``, or ``F`` for ``Q`` and ``H``) is matched by
+        the sequence number it echoes.
 
         Parameters
         ----------
@@ -154,12 +154,11 @@ class StandLink:
         """
         seq = self.send(kind, *fields)
         deadline = time.monotonic() + timeout
-        want_f = kind in ("Q", "H")
+        want = ("F", "N") if kind in ("Q", "H") else ("A", "N")
+        s = str(seq)
         while True:
             for fr in self.poll():
-                if want_f and fr.kind == "F":
-                    return fr
-                if not want_f and fr.kind in ("A", "N") and fr.fields and fr.fields[0] == str(seq):
+                if fr.kind in want and fr.fields and fr.fields[0] == s:
                     return fr
                 if on_frame is not None:
                     on_frame(fr)
