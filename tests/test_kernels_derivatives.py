@@ -69,6 +69,17 @@ def test_lag3(model, seed):
     _close(out["Lqdqdq"], np.moveaxis(_fd(lambda x: k.lag2(x, dq)["Ldqdq"], q), -1, 0))
 
 
+def test_lag4(model):
+    k = model.kernels()
+    q, dq = _state(model, 4)
+    out = k.lag4(q, dq)
+    _close(out["Lqqqq"], _fd(lambda x: k.lag3(x, dq)["Lqqq"], q))
+    _close(out["Lqqqdq"], _fd(lambda x: k.lag3(q, x)["Lqqq"], dq))  # [k, l, m, j]
+    _close(out["Lqqdqdq"], _fd(lambda x: k.lag3(q, x)["Lqqdq"], dq))  # [k, l, i, j]
+    if model.nc:
+        _close(k.con4(q)["D4h"], _fd(lambda x: k.con3(x)["D3h"], q))
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_constraint_derivatives(model, seed):
     if model.nc == 0:

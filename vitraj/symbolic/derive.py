@@ -298,6 +298,7 @@ class Velocity:
 # Blocks of Lagrangian derivatives: name -> (number of q indices, number of dq indices)
 LAG_BLOCKS_2 = {"L": (0, 0), "Lq": (1, 0), "Ldq": (0, 1), "Lqq": (2, 0), "Lqdq": (1, 1), "Ldqdq": (0, 2)}
 LAG_BLOCKS_3 = {"Lqqq": (3, 0), "Lqqdq": (2, 1), "Lqdqdq": (1, 2)}
+LAG_BLOCKS_4 = {"Lqqqq": (4, 0), "Lqqqdq": (3, 1), "Lqqdqdq": (2, 2)}
 
 
 def _body_vectors(model, kin):
@@ -493,11 +494,12 @@ def derive_lagrangian(model, order: int) -> Program:
     """Program ``lag{order}(q, dq) -> out`` with the blocks of derivatives of L.
 
     ``order=2``: L, Lq, Ldq, Lqq, Lqdq, Ldqdq (= mass matrix);
-    ``order=3``: Lqqq, Lqqdq, Lqdqdq. Index layout: ``Lqdq[k, j] = d2L/dq_k ddq_j``,
+    ``order=3``: Lqqq, Lqqdq, Lqdqdq; ``order=4``: Lqqqq, Lqqqdq, Lqqdqdq (dense
+    nq^4 blocks: meant for small models, e.g. continuous-time Newton). Index layout: ``Lqdq[k, j] = d2L/dq_k ddq_j``,
     ``Lqqdq[k, l, j] = d3L/dq_k dq_l ddq_j``, ``Lqdqdq[k, i, j] = d3L/dq_k ddq_i ddq_j``.
     """
     nq = model.nq
-    blocks = LAG_BLOCKS_2 if order == 2 else LAG_BLOCKS_3
+    blocks = {2: LAG_BLOCKS_2, 3: LAG_BLOCKS_3, 4: LAG_BLOCKS_4}[order]
     shapes = {k: (nq,) * (a + b) for k, (a, b) in blocks.items()}
     prog = Program(f"lag{order}", [("q", nq), ("dq", nq)], shapes)
     q = [sp.Symbol(f"q_{i}", real=True) for i in range(nq)]
@@ -507,7 +509,7 @@ def derive_lagrangian(model, order: int) -> Program:
     return prog
 
 
-CON_BLOCKS = {0: "h", 1: "Dh", 2: "D2h", 3: "D3h"}
+CON_BLOCKS = {0: "h", 1: "Dh", 2: "D2h", 3: "D3h", 4: "D4h"}
 
 
 def derive_constraints(model, name: str, orders) -> Program:

@@ -6,7 +6,9 @@ on first use:
 * level 2 — ``frames`` (world poses), ``lag2`` (L and its derivatives up to second
   order), ``con1`` (h, Dh), ``con2`` (D2h), and, in C, the midpoint-VI runtime;
 * level 3 — ``lag3`` (third derivatives of L), ``con3`` (D3h), needed by Newton
-  descent.
+  descent;
+* level 4 — ``lag4``, ``con4`` (fourth derivatives, dense ``nq^4`` blocks), needed by
+  the second derivatives of the continuous dynamics; meant for small models.
 
 Cache: ``$VITRAJ_CACHE`` (default ``~/.cache/vitraj``)``/kernels/<model hash>-<gen>/``
 holds the sources, the shared library and ``manifest.json`` with the SHA-256 of every
@@ -64,7 +66,11 @@ def _programs(model, level):
         return [derive.derive_frames(model), derive.derive_lagrangian(model, 2),
                 derive.derive_constraints(model, "con1", [0, 1]),
                 derive.derive_constraints(model, "con2", [2])]
-    return [derive.derive_lagrangian(model, 3), derive.derive_constraints(model, "con3", [3])]
+    if level == 3:
+        return [derive.derive_lagrangian(model, 3), derive.derive_constraints(model, "con3", [3])]
+    if level == 4:
+        return [derive.derive_lagrangian(model, 4), derive.derive_constraints(model, "con4", [4])]
+    raise ValueError(f"kernel level must be 2, 3 or 4, got {level}")
 
 
 def _c_header(model, progs) -> str:
@@ -247,6 +253,14 @@ class Kernels:
         """Lqqq, Lqqdq, Lqdqdq."""
         return self._call(3, "lag3", q, dq)
 
+    def lag4(self, q, dq):
+        """Lqqqq, Lqqqdq, Lqqdqdq (index layout as lag3: q indices first)."""
+        return self._call(4, "lag4", q, dq)
+
+    def con4(self, q):
+        """D4h (nc, nq, nq, nq, nq)."""
+        return self._trim(self._call(4, "con4", q))
+
     def con1(self, q):
         """h (nc,) and Dh (nc, nq); empty blocks when the model has no constraint."""
         return self._trim(self._call(2, "con1", q))
@@ -262,7 +276,7 @@ class Kernels:
     def con(self, q):
         return self.con1(q)
 
-    _ORDER = {"h": 0, "Dh": 1, "D2h": 2, "D3h": 3}
+    _ORDER = {"h": 0, "Dh": 1, "D2h": 2, "D3h": 3, "D4h": 4}
 
     def _trim(self, res):
         """Programs keep one dummy constraint row so buffers are never empty; drop it."""
