@@ -59,3 +59,36 @@ def test_AB_against_finite_differences(name):
         scale = max(1.0, np.abs(A[k]).max())
         assert np.abs(A[k] - Afd).max() < 2e-6 * scale
         assert np.abs(B[k] - Bfd).max() < 2e-6 * max(1.0, np.abs(B[k]).max())
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_contracted_second_derivatives_against_finite_differences(name):
+    sysd, traj = _reference(name)
+    lin = sysd.linearize_full(traj)
+    rng = np.random.default_rng(11)
+    Z = rng.normal(size=(traj.N, sysd.nx))
+    fXX, fXU, fUU = sysd.second_derivatives(lin, Z)
+    eps = 1e-5
+    k = 2
+    X, U, z = traj.X[k], traj.U[k], Z[k]
+
+    def AB(Xk, Uk):
+        """Jacobians of one step from (Xk, Uk): re-simulate it and linearize."""
+        one = sysd.project(np.stack([Xk, Xk]), Uk[None], np.zeros((1, sysd.nU, sysd.nx)))
+        A, B = sysd.linearize(one)
+        return A[0], B[0]
+
+    for j in range(sysd.nx):
+        e = np.zeros(sysd.nx)
+        e[j] = eps
+        (Ap, Bp), (Am, Bm) = AB(X + e, U), AB(X - e, U)
+        np.testing.assert_allclose(z @ (Ap - Am) / (2 * eps), fXX[k][j], atol=2e-5 * max(1, np.abs(fXX[k]).max()))
+        np.testing.assert_allclose(z @ (Bp - Bm) / (2 * eps), fXU[k][j], atol=2e-5 * max(1, np.abs(fXU[k]).max()))
+    for j in range(sysd.nU):
+        e = np.zeros(sysd.nU)
+        e[j] = eps
+        (Ap, Bp), (Am, Bm) = AB(X, U + e), AB(X, U - e)
+        np.testing.assert_allclose(z @ (Bp - Bm) / (2 * eps), fUU[k][j], atol=2e-5 * max(1, np.abs(fUU[k]).max()))
+    # symmetry
+    np.testing.assert_allclose(fXX[k], fXX[k].T, atol=1e-9 * max(1, np.abs(fXX[k]).max()))
+    np.testing.assert_allclose(fUU[k], fUU[k].T, atol=1e-9 * max(1, np.abs(fUU[k]).max()))

@@ -149,6 +149,12 @@ class DiscreteSystem:
 
     def linearize(self, traj: DiscreteTrajectory):
         """Exact ``A_k = df/dX`` (N, nx, nx) and ``B_k = df/dU`` (N, nx, nU) along ``traj``."""
+        lin = self.linearize_full(traj)
+        return lin.A, lin.B
+
+    def linearize_full(self, traj: DiscreteTrajectory) -> "Linearization":
+        """:class:`Linearization` along ``traj``: ``A``, ``B`` and the implicit-function
+        intermediates that :meth:`second_derivatives` reuses."""
         X, U, lam = traj.X, traj.U, traj.lam
         N = len(U)
         nq, nd, nk, nu, nc = self.nq, self.nd, self.nk, self.nu, self.nc
@@ -188,4 +194,114 @@ class DiscreteSystem:
         A = np.zeros((N, self.nx, self.nx))
         A[:, :, :nq + nd] = dX2[:, :, :nq + nd]
         B = dX2[:, :, nq + nd:]
-        return A, B
+        return Linearization(A, B, J, dy, dq2, b["D2D2"], traj)
+
+    def second_derivatives(self, lin: "Linearization", Z, chunk=128):
+        """Second derivatives of ``f`` contracted with adjoint vectors.
+
+        Parameters
+        ----------
+        lin : Linearization
+            From :meth:`linearize_full` along the trajectory.
+        Z : array (N, nx)
+            ``Z[k]`` weights the components of ``X_{k+1} = f(X_k, U_k)``.
+
+        Returns
+        -------
+        fXX (N, nx, nx), fXU (N, nx, nU), fUU (N, nU, nU)
+            ``sum_i Z[k, i] d2 f_i / d. d.`` at each step.
+
+        Notes
+        -----
+        With ``y = (q2[D], lam)`` solving ``R(x, y) = 0`` and outputs ``Phi(x, y)``, the
+        multiplier ``mu = -R_y^{-T} Phi_y^T z`` makes ``Lambda = z.Phi + mu.R`` stationary
+        in ``y``, and the Hessian of ``z.f`` is ``W^T (d2 Lambda) W`` with ``W`` the total
+        derivative of ``(q1, q2, lam)`` with respect to the parameters
+        ``x = (q1, p1, u1, rho)``. Only ``p2 = D2 L_d``, ``D1 L_d``, the ``Dh(q1)^T lam``
+        term and ``h(q2)`` are nonlinear; they need third derivatives of L and h.
+        """
+        traj = lin.traj
+        N = traj.N
+        out = [np.zeros((N, self.nx, self.nx)), np.zeros((N, self.nx, self.nU)), np.zeros((N, self.nU, self.nU))]
+        for s0 in range(0, N, chunk):
+            sl = slice(s0, min(N, s0 + chunk))
+            fxx, fxu, fuu = self._second_chunk(lin, np.asarray(Z, float)[sl], sl)
+            out[0][sl], out[1][sl], out[2][sl] = fxx, fxu, fuu
+        return tuple(out)
+
+    def _second_chunk(self, lin, Z, sl):
+        nq, nd, nk, nu, nc = self.nq, self.nd, self.nk, self.nu, self.nc
+        D, K, dt = self.D, self.K, self.dt
+        X, lam = lin.traj.X, lin.traj.lam[sl]
+        q1 = X[:-1, :nq][sl]
+        q2 = X[1:, :nq][sl]
+        n = len(q1)
+        zq, zp = Z[:, :nq], Z[:, nq:nq + nd]
+        kern = self.vi.kernels
+        # multiplier mu = -J^{-T} Phi_y^T z; Phi_y^T z = (zq[D] + D2D2[D, D]^T zp, 0)
+        D2D2 = lin.D2D2[sl]
+        rhs = np.zeros((n, nd + nc))
+        rhs[:, :nd] = zq[:, D] + np.einsum("nij,ni->nj", D2D2[:, D][:, :, D], zp)
+        mu = -np.linalg.solve(np.swapaxes(lin.J[sl], 1, 2), rhs[..., None])[..., 0]
+        mu1, mu2 = mu[:, :nd], mu[:, nd:]
+        # psi(qm, v) = alpha.Lq + beta.Ldq from mu1.D1Ld + zp.D2Ld
+        w1 = np.zeros((n, nq))
+        w2 = np.zeros((n, nq))
+        w1[:, D], w2[:, D] = mu1, zp
+        alpha, beta = 0.5 * dt * (w1 + w2), w2 - w1
+        qm, v = 0.5 * (q1 + q2), (q2 - q1) / dt
+        l3 = kern.lag3(qm, v)
+        Lqqq, Lqqdq, Lqdqdq = l3["Lqqq"], l3["Lqqdq"], l3["Lqdqdq"]
+        psi_qq = np.einsum("nk,nkab->nab", alpha, Lqqq) + np.einsum("nj,nabj->nab", beta, Lqqdq)
+        psi_qv = np.einsum("nk,nkab->nab", alpha, Lqqdq) + np.einsum("nj,najb->nab", beta, Lqdqdq)
+        psi_vv = np.einsum("nk,nkab->nab", alpha, Lqdqdq)
+        H = np.zeros((n, 2 * nq, 2 * nq))
+        H[:, :nq, :nq], H[:, :nq, nq:] = psi_qq, psi_qv
+        H[:, nq:, :nq], H[:, nq:, nq:] = np.swapaxes(psi_qv, 1, 2), psi_vv
+        I = np.eye(nq)
+        J1 = np.vstack([0.5 * I, -I / dt])
+        J2 = np.vstack([0.5 * I, I / dt])
+        nw = 2 * nq + nc
+        Hw = np.zeros((n, nw, nw))
+        Hw[:, :nq, :nq] = J1.T @ H @ J1
+        Hw[:, :nq, nq:2 * nq] = J1.T @ H @ J2
+        Hw[:, nq:2 * nq, :nq] = J2.T @ H @ J1
+        Hw[:, nq:2 * nq, nq:2 * nq] = J2.T @ H @ J2
+        if nc:
+            # -sum_c lam_c sum_i mu1_i Dh_c(q1)[i]  and  sum_c mu2_c h_c(q2)
+            D3h1 = kern.con3(q1)["D3h"]
+            D2h1 = kern.con2(q1)["D2h"]
+            D2h2 = kern.con2(q2)["D2h"]
+            Hw[:, :nq, :nq] -= np.einsum("nc,ni,ncijk->njk", lam, w1, D3h1)
+            Hq1lam = -np.einsum("ni,ncij->njc", w1, D2h1)
+            Hw[:, :nq, 2 * nq:] = Hq1lam
+            Hw[:, 2 * nq:, :nq] = np.swapaxes(Hq1lam, 1, 2)
+            Hw[:, nq:2 * nq, nq:2 * nq] += np.einsum("nc,ncij->nij", mu2, D2h2)
+        # W = d(q1, q2, lam)/d(q1, p1, u1, rho)
+        npar = nq + nd + nu + nk
+        W = np.zeros((n, nw, npar))
+        W[:, :nq, :nq] = I
+        W[:, nq:2 * nq, :] = lin.dq2[sl]
+        W[:, 2 * nq:, :] = lin.dy[sl][:, nd:, :]
+        Hx = np.einsum("nwa,nwv,nvb->nab", W, Hw, W)
+        fxx = np.zeros((n, self.nx, self.nx))
+        fxx[:, :nq + nd, :nq + nd] = Hx[:, :nq + nd, :nq + nd]
+        fxu = np.zeros((n, self.nx, self.nU))
+        fxu[:, :nq + nd, :] = Hx[:, :nq + nd, nq + nd:]
+        fuu = Hx[:, nq + nd:, nq + nd:]
+        return fxx, fxu, fuu
+
+
+@dataclass
+class Linearization:
+    """Exact linearization along ``traj``: ``A``, ``B`` plus the step Jacobian ``J``,
+    ``dy = d(q2[D], lam)/dx`` and ``dq2 = dq2/dx`` for the parameters
+    ``x = (q1, p1, u1, rho)``, and ``D2D2 = D2 D2 L_d``."""
+
+    A: np.ndarray
+    B: np.ndarray
+    J: np.ndarray
+    dy: np.ndarray
+    dq2: np.ndarray
+    D2D2: np.ndarray
+    traj: DiscreteTrajectory
