@@ -135,3 +135,26 @@ def test_schedule():
     assert [s.method(i) for i in range(4)] == ["steepest", "steepest", "quasi-newton", "quasi-newton"]
     with pytest.raises(ValueError):
         Schedule("gradient")
+
+
+def test_newton_converges_quadratically_on_pendulum_swingup():
+    """trep's swing-up example: quasi-Newton for 4 iterations, then Newton."""
+    from tests.builders import pendulum
+
+    sysd = DiscreteSystem(MidpointVI(pendulum(), 0.1))
+    N = 100
+    t = np.arange(N + 1) * 0.1
+    Xd = np.zeros((N + 1, sysd.nx))
+    Xd[:, 0] = np.where(t < 5, 0.0, np.pi)
+    cost = TrackingCost(Xd, np.zeros((N, sysd.nU)), Q=[1000.0, 1.0], R=[50.0])
+    eta0 = initial_trajectory(sysd, [0.0], N)
+    res = DiscreteProblem(sysd, cost).solve(eta0, schedule=[("quasi-newton", 4), ("newton", None)],
+                                            max_iter=80, atol=1e-10)
+    assert res.converged
+    assert res.trajectory.X[-1, 0] == pytest.approx(np.pi, abs=0.05)  # it swings up
+    d = np.abs([h.dgz for h in res.history if h.method == "newton"])
+    tail = d[d < 1.0][-3:]
+    assert len(tail) == 3
+    # quadratic: the exponent of successive |Dg.zeta| is about 2 (log ratio >= 1.6)
+    for d0, d1 in zip(tail[:-1], tail[1:]):
+        assert np.log(d1) / np.log(d0) >= 1.6, tail

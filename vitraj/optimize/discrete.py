@@ -2,7 +2,12 @@
 midpoint VI (:class:`~vitraj.dynamics.discrete.DiscreteTrajectory`), exact discrete
 linearization, time-varying DLQR projection gains and the discrete LQ descent problem.
 
-Tangent space: ``z_{k+1} = A_k z_k + B_k v_k``, ``z_0 = 0``. With the cost's ½
+Tangent space: ``z_{k+1} = A_k z_k + B_k v_k``, ``z_0 = 0``. Descent models
+(algorithms.md §4): steepest ``Q = R = I``; quasi-Newton: the cost Hessians; Newton:
+``Q_k = l_XX + z_{k+1}.f_XX``, ``S_k = z_{k+1}.f_XU``, ``R_k = l_UU + z_{k+1}.f_UU`` with
+the closed-loop adjoint ``z`` of :meth:`DiscreteProblem.adjoint`. When ``Gamma_k`` of the
+LQ problem is not positive definite, :class:`~vitraj.control.NotPositiveDefiniteError`
+makes the loop fall back to a lower order. With the cost's ½
 convention, ``Dg.zeta = sum_k (a_k.z_k + b_k.v_k) + r_N.z_N`` where ``a, b, r_N`` are
 the cost gradients of :class:`~vitraj.optimize.cost.TrackingCost`.
 """
@@ -11,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..control import solve_lq, tv_dlqr
+from ..control.fast import closed_loop_adjoint, riccati
 from ..dynamics.discrete import DiscreteSystem, DiscreteTrajectory
 from ..dynamics.vi import project_configuration
 from .cost import TrackingCost, _weights
@@ -25,32 +30,40 @@ class DiscreteProblem:
     ----------
     system : DiscreteSystem
     cost : TrackingCost
-    Q_proj, R_proj, P_proj : projection LQR weights (default: the cost's Q, R, P1,
-        plus a small identity so the gains exist where the cost gives zero weight)
+    Q_proj, R_proj, P_proj : projection LQR weights (default: the cost's Q, R, P1;
+        a singular R gets a 1e-6 ridge so the gains exist)
     """
 
     def __init__(self, system: DiscreteSystem, cost: TrackingCost, Q_proj=None, R_proj=None, P_proj=None):
         self.system = system
         self.cost_fn = cost
         N, nx, nU = cost.N, system.nx, system.nU
-        eps = 1e-6
-        self.Q_proj = _weights(cost.Q + eps * np.eye(nx) if Q_proj is None else Q_proj, N, nx, "Q_proj")
-        self.R_proj = _weights(cost.R + eps * np.eye(nU) if R_proj is None else R_proj, N, nU, "R_proj")
-        self.P_proj = cost.P1 + eps * np.eye(nx) if P_proj is None else np.asarray(P_proj, float)
+        # default projection weights: the cost's own (as trep does); R must be
+        # positive definite for the gains to exist, so a singular R gets a small ridge
+        R = cost.R if R_proj is None else R_proj
+        if R_proj is None and np.linalg.eigvalsh(np.asarray(cost.R)).min() <= 0:
+            R = cost.R + 1e-6 * np.eye(nU)
+        self.Q_proj = _weights(cost.Q if Q_proj is None else Q_proj, N, nx, "Q_proj")
+        self.R_proj = _weights(R, N, nU, "R_proj")
+        self.P_proj = cost.P1 if P_proj is None else np.asarray(P_proj, float)
 
     def cost(self, eta: DiscreteTrajectory) -> float:
         return self.cost_fn.value(eta.X, eta.U)
 
     def linearize(self, eta):
-        return self.system.linearize(eta)
+        return self.system.linearize_full(eta)
 
     def projection_gains(self, eta, lin):
-        A, B = lin
-        K, _ = tv_dlqr(A, B, self.Q_proj, self.R_proj, self.P_proj)
-        return K
+        return riccati(lin.A, lin.B, self.Q_proj, self.R_proj, self.P_proj)["K"]
+
+    def adjoint(self, eta, lin, K):
+        """Closed-loop adjoint: ``z_N = m_X``,
+        ``z_k = l_X - K_k^T l_U + (A_k - B_k K_k)^T z_{k+1}``; returns (N+1, nx)."""
+        a, b, rN = self.cost_fn.gradients(eta.X, eta.U)
+        return closed_loop_adjoint(lin.A, lin.B, K, a, b, rN)
 
     def descent(self, eta, lin, K, method):
-        A, B = lin
+        A, B = lin.A, lin.B
         c = self.cost_fn
         a, b, rN = c.gradients(eta.X, eta.U)
         nx, nU = self.system.nx, self.system.nU
@@ -59,11 +72,16 @@ class DiscreteProblem:
             S = None
         elif method == "quasi-newton":
             Q, R, P, S = c.Q, c.R, c.P1, None
+        elif method == "newton":
+            z = self.adjoint(eta, lin, K)
+            fXX, fXU, fUU = self.system.second_derivatives(lin, z[1:])
+            Q = c.Q + 0.5 * (fXX + np.swapaxes(fXX, 1, 2))
+            R = c.R + 0.5 * (fUU + np.swapaxes(fUU, 1, 2))
+            S, P = fXU, c.P1
         else:
-            raise NotImplementedError("Newton descent needs the contracted second derivatives of f, "
-                                      "not available yet")
-        sol = solve_lq(A, B, Q, R, a, b, P, rN, S=S)
-        dX, dU = sol.dX, sol.dU
+            raise ValueError(f"unknown descent method {method!r}")
+        sol = riccati(A, B, Q, R, P, S=S, a=a, b=b, r_N=rN)
+        dX, dU = sol["dX"], sol["dU"]
         dgz = float(np.einsum("ni,ni->", a, dX[:-1]) + np.einsum("ni,ni->", b, dU) + rN @ dX[-1])
         return (dX, dU), dgz
 

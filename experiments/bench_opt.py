@@ -1,0 +1,121 @@
+"""Benchmark: discrete projection-operator optimization on trep's published examples.
+
+Prints a table and writes experiments/results/bench_opt.json: iterations, final cost,
+final Dg.zeta, wall time and time per iteration, for
+
+* pendulum swing-up: 1 kg on a 1 m massless rod, g = 9.8, torque input; dt = 0.1 on
+  [0, 10]; reference angle 0 for the first half and pi for the second;
+  Q = diag(1000, 1) on (theta, p), R = 50 (trep's ½ convention); initial trajectory
+  theta = 0; quasi-Newton for 4 iterations, then Newton.
+* cart-pendulum: 1 kg cart (force input) carrying a 1 kg point pendulum on a 1 m rod;
+  dt = 0.1 on [0, 10]; reference angle pi with a bump pi + (7pi/8 - pi) sin(pi (t-3)/4)
+  on [3, 7); Q = diag(100, 50000, 0.1, 0.1), R = 1; initial trajectory (x, theta) = (0, pi).
+* the 2-D marionette arm tracking a feasible reference over 8 s (800 steps).
+
+Each case is timed from an already-generated kernel cache (generation is benchmarked in
+bench_mechanics.py); the best of ``--repeat`` runs is reported.
+"""
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from vitraj.dynamics.discrete import DiscreteSystem
+from vitraj.dynamics.vi import MidpointVI
+from vitraj.model.files import load_model
+from vitraj.optimize.cost import TrackingCost
+from vitraj.optimize.discrete import DiscreteProblem, initial_trajectory
+from vitraj.pipeline import consistent_pose
+
+HERE = Path(__file__).resolve().parent
+MODELS = HERE.parent / "models"
+
+
+def pendulum_swingup():
+    m = load_model(MODELS / "pendulum.toml")
+    sysd = DiscreteSystem(MidpointVI(m, 0.1))
+    N = 100
+    t = np.arange(N + 1) * 0.1
+    Xd = np.zeros((N + 1, sysd.nx))
+    Xd[:, 0] = np.where(t < 5, 0.0, np.pi)
+    cost = TrackingCost(Xd, np.zeros((N, sysd.nU)), Q=[1000.0, 1.0], R=[50.0])
+    eta0 = initial_trajectory(sysd, [0.0], N)
+    return DiscreteProblem(sysd, cost), eta0, [("quasi-newton", 4), ("newton", None)]
+
+
+def cart_pendulum():
+    m = load_model(MODELS / "cart_pole.toml")
+    sysd = DiscreteSystem(MidpointVI(m, 0.1))
+    N = 100
+    t = np.arange(N + 1) * 0.1
+    theta = np.full(N + 1, np.pi)
+    bump = (t >= 3) & (t < 7)
+    theta[bump] = np.pi + (7 * np.pi / 8 - np.pi) * np.sin(np.pi * (t[bump] - 3) / 4)
+    Xd = np.zeros((N + 1, sysd.nx))
+    Xd[:, 1] = theta
+    cost = TrackingCost(Xd, np.zeros((N, sysd.nU)), Q=[100.0, 50000.0, 0.1, 0.1], R=[1.0])
+    eta0 = initial_trajectory(sysd, [0.0, np.pi], N)
+    return DiscreteProblem(sysd, cost), eta0, [("quasi-newton", 4), ("newton", None)]
+
+
+def marionette_arm_feasible():
+    m = load_model(MODELS / "marionette_arm.toml")
+    vi = MidpointVI(m, 0.01, tol=1e-11)
+    sysd = DiscreteSystem(vi)
+    N = 800
+    q0 = consistent_pose(m, [0.6, 0.4, 0.0, 0.0])
+    t = np.arange(1, N + 1) * 0.01
+    rho = np.column_stack([q0[2] + 0.1 * np.sin(1.5 * t), q0[3] - 0.1 * np.sin(0.8 * t) ** 2])
+    ref = sysd.from_trajectory(vi.simulate(q0, N, rho=rho))
+    Q = np.diag([100, 100, 0.01, 0.01, 0.001, 0.001, 0.01, 0.01])
+    cost = TrackingCost(ref.X, ref.U, Q=Q, R=np.diag([0.01, 0.01]))
+    eta0 = initial_trajectory(sysd, q0, N)
+    return DiscreteProblem(sysd, cost), eta0, [("steepest", 2), ("quasi-newton", 2), ("newton", None)]
+
+
+CASES = {"pendulum_swingup": pendulum_swingup, "cart_pendulum": cart_pendulum,
+         "marionette_arm_feasible_8s": marionette_arm_feasible}
+TARGETS_S = {"pendulum_swingup": 0.050, "cart_pendulum": 0.015, "marionette_arm_feasible_8s": None}
+
+
+def run(name, repeat):
+    prob, eta0, schedule = CASES[name]()
+    best = None
+    for _ in range(repeat):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t0 = time.perf_counter()
+            res = prob.solve(eta0, schedule=schedule, max_iter=100, atol=1e-8)
+            wall = time.perf_counter() - t0
+        if best is None or wall < best[1]:
+            best = (res, wall)
+    res, wall = best
+    return {"case": name, "converged": res.converged, "iterations": res.iterations,
+            "methods": [h.method for h in res.history], "final_cost": res.cost,
+            "final_dgz": res.history[-1].dgz, "dgz_history": [h.dgz for h in res.history],
+            "wall_s": wall, "per_iteration_ms": 1e3 * wall / max(1, res.iterations),
+            "target_s": TARGETS_S[name], "message": res.message}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--cases", nargs="*", default=list(CASES))
+    args = ap.parse_args()
+    rows = [run(c, args.repeat) for c in args.cases]
+    print(f"{'case':28s} {'conv':>5s} {'iters':>5s} {'final cost':>14s} {'Dg.z':>10s} {'wall ms':>9s} "
+          f"{'ms/iter':>8s} {'target ms':>9s}")
+    for r in rows:
+        tgt = "-" if r["target_s"] is None else f"{1e3 * r['target_s']:.0f}"
+        print(f"{r['case']:28s} {str(r['converged']):>5s} {r['iterations']:5d} {r['final_cost']:14.8g} "
+              f"{r['final_dgz']:10.2e} {1e3 * r['wall_s']:9.1f} {r['per_iteration_ms']:8.2f} {tgt:>9s}")
+    (HERE / "results").mkdir(exist_ok=True)
+    (HERE / "results" / "bench_opt.json").write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

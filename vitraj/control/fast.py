@@ -1,0 +1,123 @@
+"""Compiled Riccati recursion, affine LQ solve and closed-loop adjoint.
+
+The same mathematics as :func:`~vitraj.control.discrete.tv_dlqr` and
+:func:`~vitraj.control.discrete.solve_lq` (conventions there), in a small hand-written
+C runtime (``lq_runtime.c``) compiled once into the kernel cache, for use inside
+optimizer loops where the per-step Python overhead of the numpy versions dominates.
+Without a C compiler these functions fall back to the numpy implementations.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .discrete import NotPositiveDefiniteError, solve_lq, tv_dlqr
+
+_SRC = Path(__file__).with_name("lq_runtime.c")
+_LIB = None
+
+
+def _library():
+    global _LIB
+    if _LIB is not None:
+        return _LIB or None
+    from ..symbolic.kernels import cache_root, find_compiler
+
+    cc = find_compiler()
+    if cc is None:
+        _LIB = False
+        return None
+    src = _SRC.read_bytes()
+    tag = hashlib.sha256(src).hexdigest()[:16]
+    path = cache_root() / f"lq-{tag}.so"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
+        os.close(fd)
+        r = subprocess.run([cc, "-O2", "-shared", "-fPIC", "-std=c99", "-o", tmp, str(_SRC), "-lm"],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            os.unlink(tmp)
+            raise RuntimeError(f"compiling {_SRC.name} failed:\n{r.stderr[-3000:]}")
+        os.replace(tmp, path)
+    lib = ctypes.CDLL(str(path))
+    dp, L, I = ctypes.POINTER(ctypes.c_double), ctypes.c_long, ctypes.c_int
+    lib.vt_riccati.restype = L
+    lib.vt_riccati.argtypes = [L, I, I] + [dp] * 9 + [I] + [dp] * 7
+    lib.vt_adjoint.restype = None
+    lib.vt_adjoint.argtypes = [L, I, I] + [dp] * 7
+    _LIB = lib
+    return lib
+
+
+def _c(x, shape):
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), shape))
+
+
+def _p(a):
+    return None if a is None else a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+
+def riccati(A, B, Q, R, P_N, S=None, a=None, b=None, r_N=None):
+    """Time-varying Riccati recursion; with ``a, b, r_N`` also the affine LQ solution.
+
+    Returns a dict with ``K`` (N, nu, nx), ``P`` (N+1, nx, nx) and, when affine,
+    ``C`` (N, nu), ``r`` (N+1, nx), ``dX`` (N+1, nx), ``dU`` (N, nu). Raises
+    :class:`NotPositiveDefiniteError` (with the step ``k``) when ``Gamma_k`` is not
+    positive definite.
+    """
+    A = np.asarray(A, float)
+    N, nx, nu = A.shape[0], A.shape[1], np.shape(B)[2]
+    affine = a is not None
+    lib = _library()
+    if lib is None:
+        if affine:
+            sol = solve_lq(A, B, Q, R, a, b, P_N, r_N, S=S)
+            return {"K": sol.K, "P": sol.P, "C": sol.C, "r": sol.r, "dX": sol.dX, "dU": sol.dU}
+        K, P = tv_dlqr(A, B, Q, R, P_N, S=S)
+        return {"K": K, "P": P}
+    Qa = np.asarray(Q, float)
+    Qa = Qa[:N] if Qa.ndim == 3 and Qa.shape[0] == N + 1 else Qa
+    args = dict(A=_c(A, (N, nx, nx)), B=_c(B, (N, nx, nu)), Q=_c(Qa, (N, nx, nx)), R=_c(R, (N, nu, nu)),
+                S=None if S is None else _c(S, (N, nx, nu)), PN=_c(P_N, (nx, nx)))
+    K = np.empty((N, nu, nx))
+    P = np.empty((N + 1, nx, nx))
+    out = {"K": K, "P": P}
+    if affine:
+        aa, bb, rr = _c(a, (N, nx)), _c(b, (N, nu)), _c(r_N, (nx,))
+        C, r, dX, dU = np.empty((N, nu)), np.empty((N + 1, nx)), np.empty((N + 1, nx)), np.empty((N, nu))
+        out.update(C=C, r=r, dX=dX, dU=dU)
+    else:
+        aa = bb = rr = C = r = dX = dU = None
+    md = np.array([np.inf])
+    fail = lib.vt_riccati(N, nx, nu, _p(args["A"]), _p(args["B"]), _p(args["Q"]), _p(args["R"]),
+                          _p(args["S"]), _p(args["PN"]), _p(aa), _p(bb), _p(rr), int(affine), _p(K), _p(P),
+                          _p(C), _p(r), _p(dX), _p(dU), _p(md))
+    if fail >= 0:
+        raise NotPositiveDefiniteError(f"Gamma_{fail} = R + B'PB is not positive definite", k=int(fail))
+    return out
+
+
+def closed_loop_adjoint(A, B, K, a, b, r_N):
+    """``z_N = r_N``, ``z_k = a_k - K_k^T b_k + (A_k - B_k K_k)^T z_{k+1}``; (N+1, nx)."""
+    A = np.ascontiguousarray(A, float)
+    N, nx, nu = A.shape[0], A.shape[1], np.shape(B)[2]
+    lib = _library()
+    if lib is None:
+        z = np.empty((N + 1, nx))
+        z[N] = r_N
+        for k in range(N - 1, -1, -1):
+            z[k] = a[k] - K[k].T @ b[k] + (A[k] - B[k] @ K[k]).T @ z[k + 1]
+        return z
+    z = np.empty((N + 1, nx))
+    Bc, Kc = _c(B, (N, nx, nu)), _c(K, (N, nu, nx))
+    ac, bc, rc = _c(a, (N, nx)), _c(b, (N, nu)), _c(r_N, (nx,))
+    lib.vt_adjoint(N, nx, nu, _p(A), _p(Bc), _p(Kc), _p(ac), _p(bc), _p(rc), _p(z))
+    return z
