@@ -70,6 +70,10 @@ int vt_step(double dt, const double *q1, const double *p1, const double *u1, con
     if (NC > 0) con1(q1, c1);
     const double *Dh1 = c1 + OFF_Dh;
     int it = 0, tiny_step = 0;
+    /* damped Newton: a step that does not decrease the residual is halved (from the
+     * previous iterate, reusing its direction) before a new Jacobian is formed */
+    double prev_q[ND + 1], prev_lam[NC1], delta[NSYS + 1], prev_res = INFINITY, t = 1.0;
+    int have_prev = 0, evals = 0;
     for (;; ++it) {
         for (int i = 0; i < NQ; ++i) { qm[i] = 0.5 * (q1[i] + q2[i]); v[i] = (q2[i] - q1[i]) / dt; }
         lag2(qm, v, lag);
@@ -83,11 +87,21 @@ int vt_step(double dt, const double *q1, const double *p1, const double *u1, con
             R[r] = x;
         }
         for (int c = 0; c < NC; ++c) R[ND + c] = c2[OFF_h + c];
+        int nonfinite = 0;
         for (int r = 0; r < NSYS; ++r) {
             double a = fabs(R[r]);
-            if (!(a == a) || isinf(a)) { res = a; *res_out = res; *iter_out = it; return VT_NONFINITE; }
+            if (!(a == a) || isinf(a)) { nonfinite = 1; res = INFINITY; break; }
             if (a > res) res = a;
         }
+        ++evals;
+        if (have_prev && res > tol && res > (1.0 - 1e-4 * t) * prev_res && t > 1.0 / 256 && evals < 4 * max_iter + 8) {
+            t *= 0.5;
+            for (int r = 0; r < ND; ++r) q2[DYN[r]] = prev_q[r] + t * delta[r];
+            for (int c = 0; c < NC; ++c) lam[c] = prev_lam[c] + t * delta[ND + c];
+            --it;
+            continue;
+        }
+        if (nonfinite) { *res_out = res; *iter_out = it; return VT_NONFINITE; }
         /* converged, or the last Newton step was at round-off level (residual floor) */
         if (res <= tol || tiny_step) break;
         if (it >= max_iter) { *res_out = res; *iter_out = it; return VT_MAXITER; }
@@ -109,6 +123,12 @@ int vt_step(double dt, const double *q1, const double *p1, const double *u1, con
         for (int r = 0; r < NSYS; ++r) R[r] = -R[r];
         if (vt_lu_solve(NSYS, J, R) != 0) { *res_out = res; *iter_out = it; return VT_SINGULAR; }
         double dmax = 0.0, qmax = 0.0;
+        for (int r = 0; r < ND; ++r) prev_q[r] = q2[DYN[r]];
+        for (int c = 0; c < NC; ++c) prev_lam[c] = lam[c];
+        for (int r = 0; r < NSYS; ++r) delta[r] = R[r];
+        prev_res = res;
+        have_prev = 1;
+        t = 1.0;
         for (int r = 0; r < ND; ++r) {
             q2[DYN[r]] += R[r];
             if (fabs(R[r]) > dmax) dmax = fabs(R[r]);
