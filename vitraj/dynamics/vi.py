@@ -137,30 +137,43 @@ class MidpointVI:
         return R, J, lg
 
     def _step_numpy(self, k, q1, p1, u1, rho1, q2_guess, lam_guess):
+        """The same damped Newton iteration as the C runtime (``vi_runtime.c``)."""
         q2 = np.array(q2_guess, dtype=float)
         q2[self.K] = rho1
         lam = np.array(lam_guess, dtype=float)
-        nd = self.model.nd
+        nd, D = self.model.nd, self.D
         tiny_step = False
-        for it in range(self.max_iter + 1):
+        prev = None  # (q2[D], lam, delta, residual) of the last accepted iterate
+        t, evals, it = 1.0, 0, 0
+        while True:
             R, J, lg = self.residual(q1, p1, u1, q2, lam)
             res = np.abs(R).max() if R.size else 0.0
             if not np.isfinite(res):
+                res = np.inf
+            evals += 1
+            if (prev is not None and res > self.tol and res > (1 - 1e-4 * t) * prev[3] and t > 1 / 256
+                    and evals < 4 * self.max_iter + 8):
+                t *= 0.5  # not a decrease: halve the step from the previous iterate
+                q2[D] = prev[0] + t * prev[2][:nd]
+                lam = prev[1] + t * prev[2][nd:]
+                continue
+            if not np.isfinite(res):
                 raise ConvergenceError(k, res, it, STATUS[3])
             if res <= self.tol or tiny_step:  # converged, or at the round-off floor
-                p2 = 0.5 * self.dt * lg["Lq"][self.D] + lg["Ldq"][self.D]
+                p2 = 0.5 * self.dt * lg["Lq"][D] + lg["Ldq"][D]
                 return q2, p2, lam
-            if it == self.max_iter:
+            if it >= self.max_iter:
                 raise ConvergenceError(k, res, it, STATUS[1])
             try:
                 delta = np.linalg.solve(J, -R)
             except np.linalg.LinAlgError:
                 raise ConvergenceError(k, res, it, STATUS[2]) from None
-            q2[self.D] += delta[:nd]
+            prev, t = (q2[D].copy(), lam.copy(), delta, res), 1.0
+            q2[D] += delta[:nd]
             lam = lam + delta[nd:]
             tiny_step = (np.abs(delta[:nd]).max(initial=0.0) <= 8 * np.finfo(float).eps
-                         * (1 + np.abs(q2[self.D]).max()) and res <= 1e3 * self.tol)
-        raise AssertionError("unreachable")
+                         * (1 + np.abs(q2[D]).max()) and res <= 1e3 * self.tol)
+            it += 1
 
     def step(self, q1, p1, u1=None, rho1=None, q2_guess=None, lam_guess=None):
         """One step: returns ``(q2, p2, lam1)``. Raises :class:`ConvergenceError`."""
