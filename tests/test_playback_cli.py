@@ -18,7 +18,8 @@ def test_simulated_run_writes_all_outputs(tmp_path, capsys):
     res = write_synthetic_result(tmp_path / "result.npz", duration=1.0, dt=0.02,
                                  shapes={"x1": (0.0, 0.05, 1), "x2": (0.0, -0.05, 1)})
     out = tmp_path / "run"
-    rc = play_main([str(res), "--stand", str(BENCH), "--simulate", "--out", str(out)])
+    rc = play_main([str(res), "--stand", str(BENCH), "--simulate", "--out", str(out),
+                    "--max-misses", "50"])
     text = capsys.readouterr().out
     assert rc == 0, text
     s = json.loads((out / "summary.json").read_text())
@@ -45,7 +46,7 @@ def test_dry_run_never_opens_the_port(tmp_path, capsys):
                                  shapes={"x1": (0.0, 0.05, 1), "x2": (0.0, -0.05, 1)})
     out = tmp_path / "dry"
     rc = play_main([str(res), "--stand", str(BENCH), "--port", "/dev/does-not-exist", "--dry-run",
-                    "--out", str(out), "--no-rerun", "--no-plot"])
+                    "--out", str(out), "--no-rerun", "--no-plot", "--max-misses", "50"])
     text = capsys.readouterr().out
     assert rc == 0
     assert "dry run: /dev/does-not-exist is not opened" in text

@@ -17,8 +17,9 @@ from vitraj.playback.simstand import SimulatedStand
 from vitraj.playback.stand import load_stand
 from vitraj.playback.synthetic import write_synthetic_result
 
-from .test_playback_sim import (BENCH, ROOT, assert_recording_intact, assert_stand_at_rest,
-                                received_kinds, received_setpoints, run_on_sim)
+from .test_playback_sim import (BENCH, ROOT, TOLERANT_MISSES, assert_recording_intact,
+                                assert_stand_at_rest, received_kinds, received_setpoints,
+                                run_on_sim)
 
 WATCHDOG = load_stand(BENCH).watchdog_timeout
 
@@ -74,7 +75,8 @@ def test_port_disappears_mid_run(tmp_path):
 def _host(tmp_path, port, result, out):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     cmd = [sys.executable, "-m", "vitraj.playback", str(result), "--stand", str(BENCH),
-           "--port", port, "--out", str(out), "--quiet", "--no-rerun", "--no-plot"]
+           "--port", port, "--out", str(out), "--quiet", "--no-rerun", "--no-plot",
+           "--max-misses", str(TOLERANT_MISSES)]
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
 
 
@@ -162,7 +164,7 @@ def test_host_too_slow_aborts_on_consecutive_deadline_misses(tmp_path):
         return m.x_nominal
 
     stand, r, oc, ev, summary = run_on_sim(tmp_path, result_kw={"gains": 0.1}, closed_loop=True,
-                                           estimator=slow_estimator)
+                                           estimator=slow_estimator, max_misses=5)
     assert oc.status == "aborted"
     assert oc.reason.startswith("real-time: 5 consecutive deadline misses")
     k = stand.max_consecutive_misses

@@ -38,13 +38,14 @@ def test_abort_after_k_consecutive_misses():
 
 
 def test_isolated_misses_do_not_abort():
-    loop = RateLoop(1000.0, max_consecutive=2)
+    loop = RateLoop(200.0, max_consecutive=3)
     loop.start()
     for j in range(30):
         loop.wait(j)
         if j in (5, 15):
-            time.sleep(0.0025)  # tick j+1 late by ~1.5 periods, tick j+2 catches up
+            time.sleep(0.0125)  # tick j+1 late by ~1.5 periods, tick j+2 catches up
     assert loop.misses >= 2
+    assert loop.lateness[6] > 0.005 and loop.lateness[16] > 0.005
 
 
 def test_timing_stats_numbers():

@@ -85,3 +85,13 @@ def test_unreadable_file(tmp_path):
         load_result(p)
     with pytest.raises(ResultFileError, match="<file>: not found"):
         load_result(tmp_path / "missing.npz")
+
+
+def test_inputs_must_be_the_next_kinematic_configuration(tmp_path):
+    t, q = synthetic_q(1.0, 0.01)
+    U = q[1:, :4].copy()
+    U[10, 1] += 1e-3
+    p = write(tmp_path, X=q, U=U, K=np.zeros((100, 4, 6)), state_names=np.array(CONFIG),
+              input_names=np.array(KINEMATIC))
+    with pytest.raises(ResultFileError, match=r": U: differs from q\^K_\(k\+1\) by up to 0.001 m"):
+        load_result(p)

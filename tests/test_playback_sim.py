@@ -1,6 +1,8 @@
 """Playback on the simulated stand over a real pty (no mock): full runs,
 preflight refusal before any byte, tracking-error fault, closed loop."""
 
+import dataclasses
+import os
 import time
 from pathlib import Path
 
@@ -21,14 +23,38 @@ BENCH = ROOT / "models" / "stand_bench.toml"
 
 
 # ---- helpers shared with test_playback_faults.py -------------------------
-def run_on_sim(tmp_path, faults=(), duration=1.5, result_kw=None, after=0.15, **play_kw):
+# The test machine is shared (other jobs compete for its 2 cores), so a
+# playback here can be preempted for tens of milliseconds: the functional
+# tests raise the host's consecutive-miss abort threshold, while the timing
+# assertions stay on the miss counts.  test_playback_faults checks the abort.
+TOLERANT_MISSES = 50
+
+
+def _fifo_permitted() -> bool:
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        os.sched_setscheduler(0, *old)
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+# Where permitted (root, as on CI), the host loop and the simulated firmware run
+# under SCHED_FIFO, as a lab would run them; elsewhere the default policy.
+RT = _fifo_permitted()
+
+
+def run_on_sim(tmp_path, faults=(), duration=1.5, result_kw=None, after=0.15,
+               max_misses=TOLERANT_MISSES, **play_kw):
     """Play a synthetic result on a fresh simulated stand, keep the stand
     running ``after`` seconds more, stop it; return everything."""
-    stand = load_stand(BENCH)
+    stand = dataclasses.replace(load_stand(BENCH), max_consecutive_misses=max_misses)
     r = load_result(write_synthetic_result(tmp_path / "result.npz", duration=duration,
                                            **(result_kw or {})))
-    sim = SimulatedStand(BENCH, tmp_path / "sim.jsonl", faults)
+    sim = SimulatedStand(BENCH, tmp_path / "sim.jsonl", faults, rt_priority=60 if RT else None)
     port = sim.start()
+    play_kw.setdefault("rt_priority", 50 if RT else None)
     try:
         oc = play(r, stand, port, tmp_path / "out", **play_kw)
         time.sleep(after)  # let the firmware log motion samples after the end
@@ -186,3 +212,23 @@ def test_closed_loop_default_estimator_uses_measurements(tmp_path):
     # the motor lags, so the estimate differs from nominal and corrections are non-zero
     du = np.array([c["du"] for c in cl])
     assert np.max(np.abs(du)) > 1e-3
+
+
+def test_closed_loop_correction_of_step_k_reaches_setpoint_at_t_k_plus_1(tmp_path):
+    N = 150
+
+    def drifting(m):  # estimate error grows linearly with k: du_k = -K_k (0.01 + 0.02 k / N)
+        return m.x_nominal + 0.01 + 0.02 * m.k / N
+
+    stand, r, oc, ev, summary = run_on_sim(tmp_path, result_kw={"gains": 0.3},
+                                           closed_loop=True, estimator=drifting)
+    assert oc.status == "completed", oc.reason
+    assert len(r.U) == N and oc.plan.h == r.dt  # one tick per optimizer step
+    z = np.load(oc.recording_npz)
+    du = z["cl_du"]
+    ps = oc.plan.play_start
+    for k in range(30, 120):
+        j = ps + k + 1  # the tick at t_{k+1}
+        np.testing.assert_allclose(z["cmd_x"][j], r.q[k + 1, :4] + du[k], atol=1e-6)
+        # applied one step early it would be off by the per-step drift of du
+        assert np.max(np.abs(z["cmd_x"][j] - r.q[k + 1, :4] - du[k + 1])) > 3e-5

@@ -14,14 +14,27 @@ Modules, one concept each:
 * :mod:`~vitraj.playback.recording` - flushed recording, npz, rerun observer;
 * :mod:`~vitraj.playback.player` - the playback session and safe shutdown;
 * :mod:`~vitraj.playback.plot` - run against the optimized trajectory;
+* :mod:`~vitraj.playback.synthetic` - smooth synthetic result files for tests;
 * :mod:`~vitraj.playback.cli` - ``vitraj play`` (:func:`play_main`).
+
+The names below are imported lazily, so that starting the simulated stand
+(``python -m vitraj.playback.simstand``) does not pay for scipy and pyserial.
 """
 
-from .player import PlaybackOutcome, play
-from .preflight import PreflightError, build_plan, prepare_sequence
-from .result import PlaybackResult, ResultFileError, load_result
-from .stand import Stand, StandFileError, load_stand
+import importlib
 
-__all__ = ["play", "PlaybackOutcome", "load_stand", "Stand", "StandFileError",
-           "load_result", "PlaybackResult", "ResultFileError", "prepare_sequence",
-           "build_plan", "PreflightError"]
+_EXPORTS = {
+    "play": "player", "PlaybackOutcome": "player",
+    "load_stand": "stand", "Stand": "stand", "StandFileError": "stand",
+    "load_result": "result", "PlaybackResult": "result", "ResultFileError": "result",
+    "prepare_sequence": "preflight", "build_plan": "preflight", "PreflightError": "preflight",
+    "play_main": "cli",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

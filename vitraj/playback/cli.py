@@ -4,7 +4,7 @@
 
     vitraj play RESULT --stand STAND (--port DEV | --simulate)
                 [--closed-loop] [--dry-run] [--out DIR] [--quiet]
-                [--rate HZ] [--no-rerun] [--no-plot] [--rt-priority N]
+                [--rate HZ] [--no-rerun] [--no-plot] [--rt-priority N] [--max-misses K]
 
 ``--simulate`` plays on the simulated stand (a separate process on a pty,
 same serial path as a real port).  ``--dry-run`` runs the preflight and
@@ -22,6 +22,7 @@ Exit codes: 0 completed, 2 usage or unreadable input, 3 refused by preflight,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -51,6 +52,9 @@ def build_parser(prog: str = "vitraj play") -> argparse.ArgumentParser:
     ap.add_argument("--no-plot", action="store_true", help="do not write playback.png")
     ap.add_argument("--rt-priority", type=int, metavar="N",
                     help="run the real-time loop under SCHED_FIFO priority N, if permitted")
+    ap.add_argument("--max-misses", type=int, metavar="K",
+                    help="abort after K consecutive deadline misses (default: the stand's "
+                         "max_consecutive_misses)")
     return ap
 
 
@@ -75,6 +79,11 @@ def play_main(argv: list[str] | None = None) -> int:
     except (StandFileError, ResultFileError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if a.max_misses is not None:
+        if a.max_misses < 1:
+            print("error: --max-misses must be >= 1", file=sys.stderr)
+            return 2
+        stand = dataclasses.replace(stand, max_consecutive_misses=a.max_misses)
     out = Path(a.out) if a.out else Path("out/playback") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     sim = None

@@ -9,8 +9,11 @@ axes driving ``input_names``:
 * ``xhat_k`` comes from an *estimator*: any callable taking a
   :class:`Measurement` (latest feedback) and returning the state estimate
   (nx,) in ``state_names`` order.  It is evaluated once per optimizer step,
-  on the first command tick with result time >= t_k, and ``du_k`` is held
-  until the next step.  :class:`DefaultEstimator` uses measured axis
+  on the first command tick with result time >= t_k.
+* ``du_k`` is added to the set-points with result time in (t_k, t_{k+1}], so
+  the set-point for t_{k+1} is q^K_{k+1} + du_k = U_k + du_k = u_k, the
+  input of step k in the result's convention (U_k = rho_k = q^K_{k+1} is
+  checked by the loader).  :class:`DefaultEstimator` uses measured axis
   positions and sensors whose names match state names, and the nominal
   ``X_k`` for every other state component (which then contributes no
   correction).
@@ -166,15 +169,22 @@ class ClosedLoop:
         self.axis_of_input = np.array([stand.drives.index(n) for n in result.input_names], int)
         self.limiter = CorrectionLimiter(plan, stand)
         self.k = -1
-        self.du_axes = np.zeros(stand.n_axes)
+        self.du: dict[int, np.ndarray] = {}
         self.last_xhat = None
 
     def step_of(self, j: int) -> int:
-        """Optimizer step of tick ``j`` (-1 outside the play phase)."""
+        """Optimizer step k with t_k <= t < t_{k+1} at tick ``j`` (-1 outside play)."""
         if self.plan.phase[j] != PHASE_PLAY:
             return -1
         k = int(np.floor((self.plan.t_result[j] - self.r.t[0]) / self.r.dt + 1e-9))
         return min(max(k, 0), len(self.r.U) - 1)
+
+    def applied_step_of(self, j: int) -> int:
+        """Optimizer step k with t_k < t <= t_{k+1} at tick ``j`` (-1 if none)."""
+        if self.plan.phase[j] != PHASE_PLAY:
+            return -1
+        k = int(np.ceil((self.plan.t_result[j] - self.r.t[0]) / self.r.dt - 1e-9)) - 1
+        return min(k, len(self.r.U) - 1)
 
     def setpoint(self, j: int, t: float, fb_tick: int, fb_x, fb_sensors):
         """Set-point of tick ``j`` and, at a new optimizer step, the estimate.
@@ -188,9 +198,7 @@ class ClosedLoop:
         """
         k = self.step_of(j)
         new = None
-        if k < 0:
-            self.du_axes = np.zeros(self.stand.n_axes)
-        elif k != self.k:
+        if k >= 0 and k != self.k:
             self.k = k
             m = Measurement(t=t, tick=fb_tick, x=np.asarray(fb_x, float),
                             drives=self.stand.drives, sensors=np.asarray(fb_sensors, float),
@@ -201,8 +209,11 @@ class ClosedLoop:
                 raise ValueError(f"estimator returned {xhat!r} for step {k}: expected "
                                  f"{self.r.X[k].shape[0]} finite values")
             du = self.r.K[k] @ (self.r.X[k] - xhat)
-            self.du_axes = np.zeros(self.stand.n_axes)
-            self.du_axes[self.axis_of_input] = du
+            self.du[k] = du
             self.last_xhat = xhat
             new = (k, xhat, du)
-        return self.limiter(j, self.du_axes), new
+        ka = self.applied_step_of(j)
+        target = np.zeros(self.stand.n_axes)
+        if ka >= 0 and ka in self.du:
+            target[self.axis_of_input] = self.du[ka]
+        return self.limiter(j, target), new

@@ -158,13 +158,10 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
     Returns
     -------
     PlaybackOutcome
-        Never raises for stand or link faults; these end as ``aborted``.
-
-    Raises
-    ------
-    PreflightError
-        Not raised: a refused sequence returns status ``refused`` with the
-        report as ``reason``.
+        Stand, link and real-time faults end as ``aborted``; a sequence or
+        plan refused by the preflight ends as ``refused`` with the report as
+        ``reason``; Ctrl-C or SIGTERM ends as ``interrupted``.  In every
+        case the stand has been sent stop/disable if it had been enabled.
     """
     say = log or (lambda *_: None)
     out = Path(out_dir)

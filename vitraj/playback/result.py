@@ -196,6 +196,11 @@ def load_result(path: str | Path) -> PlaybackResult:
                 if n not in knames:
                     raise ResultFileError(f"{fname}: input_names: {n!r} is not a kinematic name "
                                           "(inputs are kinematic set-points)")
+            rho = q[1:, [cnames.index(n) for n in inames]]
+            dev = float(np.max(np.abs(U - rho)))
+            if dev > 1e-6:
+                raise ResultFileError(f"{fname}: U: differs from q^K_(k+1) by up to {dev:.3g} m "
+                                      "(the contract is U_k = rho_k = q^K_(k+1))")
     return PlaybackResult(t=t, dt=dt, q=q, config_names=cnames, kinematic_names=knames,
                           X=X, U=U, K=K, state_names=snames, input_names=inames, path=p)
 

@@ -59,7 +59,7 @@ import numpy as np
 from . import protocol as P
 from .stand import Stand, load_stand
 
-__all__ = ["Firmware", "SimulatedStand", "main"]
+__all__ = ["Firmware", "SimulatedStand", "main", "read_events", "run"]
 
 _G = 9.81
 
