@@ -158,7 +158,7 @@ def build_parser():
     s.add_argument("--method", choices=["discrete", "continuous"], default="discrete")
     s.add_argument("--dt", type=float, default=0.01, help="time step in s (default 0.01)")
     s.add_argument("--duration", type=float, default=None, help="seconds of animation to use (default: all)")
-    s.add_argument("--max-iter", type=int, default=60)
+    s.add_argument("--max-iter", type=int, default=100)
     s.add_argument("--out", default="out/optimize", help="output directory (default out/optimize)")
     common(s)
     s = sub.add_parser("simulate", help="simulate a model with its kinematic inputs held")

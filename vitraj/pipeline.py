@@ -67,14 +67,22 @@ class TrackingRun:
     weights: dict
 
 
-def tracking_problem(model, desired, dt, momentum_weight=1e-3, input_weight=1e-4, tol=1e-11):
-    """Discrete system, tracking cost and initial trajectory for a desired trajectory."""
+def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocity_weight=1.0,
+                     input_weight=0.1, tol=1e-11):
+    """Discrete system, tracking cost and initial trajectory for a desired trajectory.
+
+    Weights (½ convention, :mod:`vitraj.optimize.cost`): each configuration its
+    ``desired.weights`` entry; dynamic momenta ``momentum_weight`` (their desired values
+    are derived from the desired motion); kinematic velocities
+    ``kinematic_velocity_weight`` (desired 0 for free strings: it keeps string motion
+    smooth); inputs ``input_weight`` (force inputs toward 0, ``rho`` toward the
+    nominal string values)."""
     vi = MidpointVI(model, dt, tol=tol)
     system = DiscreteSystem(vi)
     qd = desired.q
     Xd, Ud = desired_states(system, qd)
     wq = np.asarray(desired.weights, float)
-    wv = wq[system.K]
+    wv = np.full(system.nk, kinematic_velocity_weight)
     Q = np.diag(np.concatenate([wq, np.full(system.nd, momentum_weight), wv]))
     R = np.diag(np.concatenate([np.full(system.nu, input_weight), np.full(system.nk, input_weight)]))
     cost = TrackingCost(Xd, Ud, Q=Q, R=R)
@@ -84,7 +92,7 @@ def tracking_problem(model, desired, dt, momentum_weight=1e-3, input_weight=1e-4
     return system, cost, eta0, weights
 
 
-def run_tracking(model, desired, dt, schedule=(("steepest", 4), ("quasi-newton", None)), max_iter=60,
+def run_tracking(model, desired, dt, schedule=(("steepest", 4), ("newton", None)), max_iter=100,
                  observers=(), **options):
     """Optimize ``model`` to track ``desired`` (a DesiredTrajectory). Returns TrackingRun."""
     system, cost, eta0, weights = tracking_problem(model, desired, dt)
