@@ -269,12 +269,54 @@ class Velocity:
     A derivative is addressed by ``(alpha, beta)``: sorted q-indices ``alpha`` and
     dq-indices ``beta`` (at most one dq-derivative is non-zero since the velocity is
     linear in dq).
+
+    The q-derivatives use prefix sums along the path instead of a sum over every joint:
+    with ``alpha = (a_1 <= ... <= a_m)`` and ``C_pre[w] = w_{p_1} x (... x (w_{p_r} x w))``,
+
+        d^m xdot / dq_alpha = sum_j C_{a_1..a_{j-1}}[Omega_(a_{j-1}, a_j] x D(a_j..a_m)]
+                              + C_{a_1..a_m}[V_(>a_m)],
+
+    where ``Omega_(lo, hi] = sum_{lo < i <= hi} dq_i w_i`` and
+    ``V_(>k) = sum_{i > k} dq_i dx/dq_i``: ``O(m^2)`` products per derivative, so the
+    second-order kernels cost ``O(d^2)`` per tracked vector of path length ``d``.
     """
 
     def __init__(self, x: Tracked, dq):
         self.x = x
         self.dq = dq
         self._v = {}
+        self._pos = {i: t for t, i in enumerate(x.path)}
+        self._omega = None
+        self._vsuf = None
+
+    def _prefix_sums(self):
+        if self._omega is not None:
+            return
+        L = self.x.kin.prog.let
+        joints = self.x.kin.joints
+        om, acc = [], (ZERO, ZERO, ZERO)
+        for i in self.x.path:
+            j = joints[i]
+            if j.rotation:
+                acc = tuple(L(acc[c] + self.dq[i] * j.axis[c]) for c in range(3))
+            om.append(acc)
+        suf, acc = [None] * len(self.x.path), (ZERO, ZERO, ZERO)
+        for t in range(len(self.x.path) - 1, -1, -1):
+            suf[t] = acc  # sum over i after position t
+            Di = self.x.d((self.x.path[t],))
+            if not _is_zero3(Di):
+                acc = tuple(L(acc[c] + self.dq[self.x.path[t]] * Di[c]) for c in range(3))
+        self._omega, self._vsuf, self._vall = om, suf, acc
+
+    def _chain(self, prefix, w):
+        """``w_{p_1} x (w_{p_2} x ... x (w_{p_r} x w))``; zero through a translation."""
+        L = self.x.kin.prog.let
+        for a in reversed(prefix):
+            j = self.x.kin.joints[a]
+            if not j.rotation or _is_zero3(w):
+                return ZERO3
+            w = tuple(L(e) for e in _cross(j.axis, w))
+        return w
 
     def d(self, alpha, beta):
         if len(beta) >= 2:
@@ -283,14 +325,32 @@ class Velocity:
             return self.x.d(tuple(sorted(alpha + beta)))
         if alpha in self._v:
             return self._v[alpha]
-        acc = [ZERO, ZERO, ZERO]
-        for i in self.x.path:
-            Di = self.x.d(tuple(sorted(alpha + (i,))))
-            if _is_zero3(Di):
+        if any(i not in self._pos for i in alpha):
+            return ZERO3
+        self._prefix_sums()
+        L = self.x.kin.prog.let
+        if not alpha:
+            self._v[alpha] = self._vall
+            return self._vall
+        total = [ZERO, ZERO, ZERO]
+        m = len(alpha)
+        for j in range(m):
+            hi = self._pos[alpha[j]]
+            Om = self._omega[hi]
+            if j > 0:
+                lo = self._pos[alpha[j - 1]]
+                Om = tuple(Om[c] - self._omega[lo][c] for c in range(3))
+            if _is_zero3(Om):
                 continue
-            for c in range(3):
-                acc[c] = acc[c] + self.dq[i] * Di[c]
-        out = tuple(self.x.kin.prog.let(e) for e in acc)
+            inner = self.x.d(alpha[j:])
+            if _is_zero3(inner):
+                continue
+            Om = tuple(L(e) for e in Om)
+            term = self._chain(alpha[:j], tuple(L(e) for e in _cross(Om, inner)))
+            total = [total[c] + term[c] for c in range(3)]
+        term = self._chain(alpha, self._vsuf[self._pos[alpha[-1]]])
+        total = [total[c] + term[c] for c in range(3)]
+        out = tuple(L(e) for e in total)
         self._v[alpha] = out
         return out
 
