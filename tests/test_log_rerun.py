@@ -256,3 +256,13 @@ def test_geometry_of_branched_and_prismatic_models():
     assert g.link_names == ["bob"] and np.allclose(g.links[0][0], [[0, 0], [1, 0]])
     with pytest.raises(ValueError):
         geometry(builders.pendulum(), np.zeros((3, 2)))
+
+
+def test_without_desired_trajectory(run, tmp_path):
+    """A simulation result (no ``qd``) gives the optimized/simulated layers only."""
+    arrays = {k: v for k, v in run[2].items() if k != "qd"}
+    info = write_recording(tmp_path / "sim.rrd", arrays, builders.string_arm())
+    data = read_rrd(tmp_path / "sim.rrd")
+    assert not [e for e in data if "desired" in e]
+    assert data["/joints/elbow/optimized"]["rows"] == len(arrays["t"])
+    assert "world/optimized/links" in info["entities"]

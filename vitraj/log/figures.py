@@ -125,7 +125,7 @@ def angles_figure(model, t, q, qd) -> Figure:
     model : Model
     t : ndarray, shape (N+1,)
     q, qd : ndarray, shape (N+1, nq)
-        Optimized and desired configurations.
+        Optimized and desired configurations (``qd`` may be None: no desired lines).
 
     Returns
     -------
@@ -140,7 +140,8 @@ def angles_figure(model, t, q, qd) -> Figure:
     for k, i in enumerate(idx):
         name = model.config_names[i]
         ax = axes[k]
-        ax.plot(t, qd[:, i], "--", color=DESIRED, lw=1.8, gid=f"desired:{name}", label="desired")
+        if qd is not None:
+            ax.plot(t, qd[:, i], "--", color=DESIRED, lw=1.8, gid=f"desired:{name}", label="desired")
         ax.plot(t, q[:, i], "-", color=MARIONETTE, lw=1.2, gid=f"optimized:{name}", label="optimized")
         ax.set_title(f"{_letter(k)} {humanize(name)} angle")
         ax.set_ylabel("angle [rad]")
@@ -234,6 +235,7 @@ def snapshots_figure(model, t, q, qd, count=6, dims=None) -> Figure:
     model : Model
     t : ndarray, shape (N+1,)
     q, qd : ndarray, shape (N+1, nq)
+        Optimized and desired configurations (``qd`` may be None: no desired links).
     count : int
         Number of snapshots (evenly spaced, first and last included).
     dims : {None, 2, 3}
@@ -248,6 +250,8 @@ def snapshots_figure(model, t, q, qd, count=6, dims=None) -> Figure:
         index).
     """
     ks = snapshot_indices(len(t), count)
+    has_desired = qd is not None
+    qd = q if qd is None else qd
     sel = np.concatenate([q[ks], qd[ks]])
     both = geometry(model, sel, dims=dims)
     g_opt, g_des = both.rows(slice(0, len(ks))), both.rows(slice(len(ks), 2 * len(ks)))
@@ -268,7 +272,7 @@ def snapshots_figure(model, t, q, qd, count=6, dims=None) -> Figure:
     for j, k in enumerate(ks):
         kw = {"projection": "3d"} if both.dims == 3 else {}
         ax = fig.add_subplot(nrows, ncols, j + 1, **kw)
-        for c, name in enumerate(g_des.link_names):
+        for c, name in enumerate(g_des.link_names if has_desired else []):
             p = g_des.links[c][j]
             ax.plot(*p.T, "-", color=DESIRED, lw=4, alpha=0.6, solid_capstyle="round",
                     gid=f"snapshot:{k}:desired:{name}")
@@ -333,7 +337,7 @@ def figure_writers(arrays, model, meta=None, *, final_cost=None, snapshots=6, dp
     fc = meta.get("final_cost") if final_cost is None else final_cost
     t = np.asarray(arrays["t"], float)
     q = np.asarray(arrays["q"], float)
-    qd = np.asarray(arrays.get("qd", q), float)
+    qd = np.asarray(arrays["qd"], float) if "qd" in arrays else None
     u = arrays.get("u")
 
     def saver(make):

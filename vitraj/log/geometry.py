@@ -207,6 +207,8 @@ def skeleton(model) -> Skeleton:
     vertex = {p: Vertex(p) for p in children}
     # stubs for bodies whose point has no outgoing edge inside the body's own subtree
     for b in model.bodies:
+        if b.frame not in mech:  # a body moved only by kinematic configurations
+            continue
         p = point_of[b.frame]
         inside = [c for c in children[p] if _is_descendant(frames, c, b.frame)]
         if not inside and np.linalg.norm(b.com) > ZERO_TOL:
@@ -232,10 +234,11 @@ def skeleton(model) -> Skeleton:
             names.append("-".join(dict.fromkeys(on)) or chain[-1])
 
     # make chain names unique
+    dup = {n for n in names if names.count(n) > 1}
     counts = {}
     for i, n in enumerate(names):
-        counts[n] = counts.get(n, 0) + 1
-        if names.count(n) > 1:
+        if n in dup:
+            counts[n] = counts.get(n, 0) + 1
             names[i] = f"{n}_{counts[n]}"
 
     strings, snames = [], []

@@ -179,7 +179,8 @@ def write_recording(path, run, model=None, *, history=None, final_cost=None, met
     run : str, Path or Mapping
         A run directory (``result.npz`` and ``result.json``) or a mapping of the
         ``result.npz`` arrays. Used: ``t``, ``q``, ``qd``, ``u`` and the
-        ``history_<field>`` arrays.
+        ``history_<field>`` arrays. Without ``qd`` (e.g. a ``vitraj simulate`` run)
+        the ``desired`` entities are left out.
     model : Model, str or Path, optional
         The run's model (or its file); default: ``meta["model"]``.
     history : IterationLog, Mapping or list, optional
@@ -217,7 +218,8 @@ def write_recording(path, run, model=None, *, history=None, final_cost=None, met
         final_cost = meta.get("final_cost")
     t = np.asarray(arrays["t"], float)
     q = np.asarray(arrays["q"], float)
-    qd = np.asarray(arrays.get("qd", q), float)
+    has_desired = "qd" in arrays  # a simulation has no desired trajectory
+    qd = np.asarray(arrays["qd"] if has_desired else q, float)
     n = len(t)
     if q.shape != (n, model.nq) or qd.shape != (n, model.nq):
         raise ValueError(f"q {q.shape} and qd {qd.shape} must both be (len(t), nq) = ({n}, {model.nq})")
@@ -261,9 +263,11 @@ def write_recording(path, run, model=None, *, history=None, final_cost=None, met
                     entities[f"optimization/{name}"] = m
 
         # ---- time timeline: geometry
-        for prefix, geo, colors, order in (
-                ("world/desired", g_des, (DESIRED_COLOR, DESIRED_STRING_COLOR, DESIRED_STRING_COLOR), 1.0),
-                ("world/optimized", g_opt, (OPTIMIZED_COLOR, STRING_COLOR, ORIGIN_COLOR), 2.0)):
+        layers = [("world/optimized", g_opt, (OPTIMIZED_COLOR, STRING_COLOR, ORIGIN_COLOR), 2.0)]
+        if has_desired:
+            layers.insert(0, ("world/desired", g_des, (DESIRED_COLOR, DESIRED_STRING_COLOR,
+                                                       DESIRED_STRING_COLOR), 1.0))
+        for prefix, geo, colors, order in layers:
             for k in _log_geometry(rec, rr, prefix, geo, t, *colors, order):
                 entities[f"{prefix}/{k}"] = n
         if both.dims == 3:
@@ -276,9 +280,11 @@ def write_recording(path, run, model=None, *, history=None, final_cost=None, met
         tcol = rr.TimeColumn(TIME, duration=_durations(t))
         for i in joint_angle_indices(model):
             name = model.config_names[i]
-            _series(rec, rr, f"joints/{name}/desired", tcol, qd[:, i], f"{name} desired", DESIRED_COLOR, 2.0)
+            if has_desired:
+                _series(rec, rr, f"joints/{name}/desired", tcol, qd[:, i], f"{name} desired", DESIRED_COLOR, 2.0)
+                entities[f"joints/{name}/desired"] = n
             _series(rec, rr, f"joints/{name}/optimized", tcol, q[:, i], f"{name} optimized", OPTIMIZED_COLOR)
-            entities[f"joints/{name}/desired"] = entities[f"joints/{name}/optimized"] = n
+            entities[f"joints/{name}/optimized"] = n
         for i in model.kinematic_indices:
             name = model.config_names[int(i)]
             _series(rec, rr, f"inputs/{name}", tcol, q[:, int(i)], name, STRING_COLOR)
