@@ -9,7 +9,7 @@ from tests import builders
 from vitraj.dynamics.discrete import DiscreteSystem
 from vitraj.dynamics.vi import MidpointVI, project_configuration
 from vitraj.model.model import ModelBuilder
-from vitraj.optimize.cost import TrackingCost
+from vitraj.optimize.cost import TrackingCost, kinematic_acceleration_weights
 from vitraj.optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
 from vitraj.optimize.pronto import OptimizationWarning, Schedule
 
@@ -89,10 +89,30 @@ def _arm_problem(N=150, dt=0.01):
     return arm, sysd, ref, q0
 
 
-def test_cost_derivative_matches_finite_differences():
+def test_kinematic_acceleration_weights_equal_their_definition():
+    arm, sysd, ref, q0 = _arm_problem(N=30)
+    w = np.array([2.0, 3.0])
+    Qa, Sa, Ra = kinematic_acceleration_weights(sysd, w)
+    zX, zU = np.zeros_like(ref.X), np.zeros_like(ref.U)
+    cost = TrackingCost(zX, zU, Q=Qa, R=Ra, P1=np.zeros((sysd.nx, sysd.nx)), S=Sa)
+    qK = ref.X[:, sysd.K]
+    acc = (ref.U[:, sysd.nu:] - qK[:-1] - sysd.dt * ref.X[:-1, sysd.nq + sysd.nd:]) / sysd.dt ** 2
+    # with v_k = (q_k - q_{k-1})/dt this is the second difference of the string variables
+    np.testing.assert_allclose(acc[1:], np.diff(qK, 2, axis=0) / sysd.dt ** 2, rtol=1e-9, atol=1e-6)
+    # (1/dt^4-scaled weights: agreement to round-off of that cancellation)
+    assert np.isclose(cost.value(ref.X, ref.U), 0.5 * np.sum(w * acc ** 2), rtol=1e-7)
+
+
+@pytest.mark.parametrize("with_cross", [False, True])
+def test_cost_derivative_matches_finite_differences(with_cross):
     arm, sysd, ref, q0 = _arm_problem(N=60)
     Q = np.diag([100, 100, 0.01, 0.01, 0.0, 0.0, 0.01, 0.01])
-    cost = TrackingCost(ref.X, ref.U, Q=Q, R=np.diag([0.01, 0.01]))
+    R = np.diag([0.01, 0.01])
+    S = None
+    if with_cross:
+        Qa, S, Ra = kinematic_acceleration_weights(sysd, 1e-4)
+        Q, R = Q + Qa, R + Ra
+    cost = TrackingCost(ref.X, ref.U, Q=Q, R=R, S=S)
     prob = DiscreteProblem(sysd, cost)
     eta = initial_trajectory(sysd, q0, 60)
     lin = prob.linearize(eta)

@@ -16,7 +16,7 @@ import numpy as np
 from .dynamics.discrete import DiscreteSystem
 from .dynamics.vi import MidpointVI, project_configuration
 from .model.elements import DistanceConstraint
-from .optimize.cost import TrackingCost
+from .optimize.cost import TrackingCost, kinematic_acceleration_weights
 from .optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
 
 MODELS_DIR_CANDIDATES = ("models",)
@@ -68,7 +68,7 @@ class TrackingRun:
 
 
 def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocity_weight=1.0,
-                     input_weight=0.1, tol=1e-11):
+                     input_weight=0.1, kinematic_acceleration_weight=1e-4, tol=1e-11):
     """Discrete system, tracking cost and initial trajectory for a desired trajectory.
 
     Weights (½ convention, :mod:`vitraj.optimize.cost`): each configuration its
@@ -76,7 +76,9 @@ def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocit
     are derived from the desired motion); kinematic velocities
     ``kinematic_velocity_weight`` (desired 0 for free strings: it keeps string motion
     smooth); inputs ``input_weight`` (force inputs toward 0, ``rho`` toward the
-    nominal string values)."""
+    nominal string values); kinematic accelerations ``kinematic_acceleration_weight``
+    (:func:`~vitraj.optimize.cost.kinematic_acceleration_weights`: smooth string motion,
+    as the continuous formulation's input weight gives)."""
     vi = MidpointVI(model, dt, tol=tol)
     system = DiscreteSystem(vi)
     qd = desired.q
@@ -85,10 +87,15 @@ def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocit
     wv = np.full(system.nk, kinematic_velocity_weight)
     Q = np.diag(np.concatenate([wq, np.full(system.nd, momentum_weight), wv]))
     R = np.diag(np.concatenate([np.full(system.nu, input_weight), np.full(system.nk, input_weight)]))
-    cost = TrackingCost(Xd, Ud, Q=Q, R=R)
+    if kinematic_acceleration_weight:
+        Qa, Sa, Ra = kinematic_acceleration_weights(system, kinematic_acceleration_weight)
+        cost = TrackingCost(Xd, Ud, Q=Q + Qa, R=R + Ra, S=Sa, P1=Q)
+    else:
+        cost = TrackingCost(Xd, Ud, Q=Q, R=R)
     q0 = consistent_pose(model, qd[0])
     eta0 = initial_trajectory(system, q0, len(qd) - 1)
-    weights = {"Q": np.diag(Q).tolist(), "R": np.diag(R).tolist()}
+    weights = {"Q": np.diag(Q).tolist(), "R": np.diag(R).tolist(),
+               "kinematic_acceleration": kinematic_acceleration_weight}
     return system, cost, eta0, weights
 
 

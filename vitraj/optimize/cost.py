@@ -2,11 +2,14 @@
 
 Convention (with the ½ factor, as trep's discrete optimizer)::
 
-    h(X, U) = sum_{k<N} [ ½ (X_k - Xd_k)^T Q_k (X_k - Xd_k) + ½ (U_k - Ud_k)^T R_k (U_k - Ud_k) ]
-              + ½ (X_N - Xd_N)^T P1 (X_N - Xd_N)
+    h(X, U) = sum_{k<N} [ ½ eX_k^T Q_k eX_k + eX_k^T S_k eU_k + ½ eU_k^T R_k eU_k ]
+              + ½ eX_N^T P1 eX_N,        eX = X - Xd,  eU = U - Ud
 
-``Q`` is ``(nx, nx)`` or ``(N, nx, nx)``, ``R`` is ``(nU, nU)`` or ``(N, nU, nU)``;
-``P1`` defaults to ``Q`` (its last entry). Layouts of ``X`` and ``U`` are those of
+``Q`` is ``(nx, nx)`` or ``(N, nx, nx)``, ``R`` is ``(nU, nU)`` or ``(N, nU, nU)``, the
+optional cross weight ``S`` is ``(nx, nU)`` or ``(N, nx, nU)``; ``P1`` defaults to
+``Q`` (its last entry). The cross weight expresses penalties on quantities that mix
+state and input, such as the kinematic accelerations
+(:func:`kinematic_acceleration_weights`). Layouts of ``X`` and ``U`` are those of
 :mod:`vitraj.dynamics.discrete`. The seed paper writes the same cost without the ½;
 its optimum is the same and its value is twice ours.
 """
@@ -46,6 +49,7 @@ class TrackingCost:
     Q: np.ndarray
     R: np.ndarray
     P1: np.ndarray | None = None
+    S: np.ndarray | None = None
 
     def __post_init__(self):
         self.Xd = np.asarray(self.Xd, dtype=float)
@@ -56,6 +60,13 @@ class TrackingCost:
         nU = self.Ud.shape[1]
         self.Q = _weights(self.Q, N, nx, "Q")
         self.R = _weights(self.R, N, nU, "R")
+        if self.S is not None:
+            S = np.asarray(self.S, dtype=float)
+            if S.shape == (nx, nU):
+                S = np.broadcast_to(S, (N, nx, nU))
+            if S.shape != (N, nx, nU):
+                raise ValueError(f"S must have shape ({nx}, {nU}) or ({N}, {nx}, {nU}); got {S.shape}")
+            self.S = S
         P1 = self.Q[-1] if self.P1 is None else np.asarray(self.P1, dtype=float)
         self.P1 = np.diag(P1) if P1.ndim == 1 else P1
         if self.P1.shape != (nx, nx):
@@ -68,12 +79,35 @@ class TrackingCost:
     def value(self, X, U) -> float:
         eX, eU = X[:-1] - self.Xd[:-1], U - self.Ud
         eN = X[-1] - self.Xd[-1]
-        return float(0.5 * np.einsum("ni,nij,nj->", eX, self.Q, eX)
+        cross = 0.0 if self.S is None else np.einsum("ni,nij,nj->", eX, self.S, eU)
+        return float(0.5 * np.einsum("ni,nij,nj->", eX, self.Q, eX) + cross
                      + 0.5 * np.einsum("ni,nij,nj->", eU, self.R, eU)
                      + 0.5 * eN @ self.P1 @ eN)
 
     def gradients(self, X, U):
         """``a_k = l_X`` (N, nx), ``b_k = l_U`` (N, nU), ``r_N = m_X`` (nx,)."""
-        a = np.einsum("nij,nj->ni", self.Q, X[:-1] - self.Xd[:-1])
-        b = np.einsum("nij,nj->ni", self.R, U - self.Ud)
+        eX, eU = X[:-1] - self.Xd[:-1], U - self.Ud
+        a = np.einsum("nij,nj->ni", self.Q, eX)
+        b = np.einsum("nij,nj->ni", self.R, eU)
+        if self.S is not None:
+            a = a + np.einsum("nij,nj->ni", self.S, eU)
+            b = b + np.einsum("nji,nj->ni", self.S, eX)
         return a, b, self.P1 @ (X[-1] - self.Xd[-1])
+
+
+def kinematic_acceleration_weights(system, weight):
+    """``(Q, S, R)`` terms of ``½ sum_k weight_j a_kj^2`` on the kinematic accelerations
+    ``a_k = (rho_k - q_k[K] - dt v_k) / dt^2`` (a linear map of ``(X_k, U_k)``), to add to
+    a :class:`TrackingCost`'s weights. It keeps string motion smooth, as the
+    continuous formulation does by weighting string accelerations (its inputs).
+
+    ``weight``: scalar or per kinematic configuration (``nk``)."""
+    nq, nd, nk, nu, dt = system.nq, system.nd, system.nk, system.nu, system.dt
+    w = np.broadcast_to(np.asarray(weight, dtype=float), (nk,))
+    CX = np.zeros((nk, system.nx))
+    CU = np.zeros((nk, system.nU))
+    CX[np.arange(nk), system.K] = -1.0 / dt ** 2
+    CX[np.arange(nk), nq + nd + np.arange(nk)] = -1.0 / dt
+    CU[np.arange(nk), nu + np.arange(nk)] = 1.0 / dt ** 2
+    W = np.diag(w)
+    return CX.T @ W @ CX, CX.T @ W @ CU, CU.T @ W @ CU

@@ -30,11 +30,12 @@ class DiscreteProblem:
     ----------
     system : DiscreteSystem
     cost : TrackingCost
-    Q_proj, R_proj, P_proj : projection LQR weights (default: the cost's Q, R, P1;
-        a singular R gets a 1e-6 ridge so the gains exist)
+    Q_proj, R_proj, P_proj, S_proj : projection LQR weights (default: the cost's Q, R,
+        P1 and S; a singular R gets a 1e-6 ridge so the gains exist)
     """
 
-    def __init__(self, system: DiscreteSystem, cost: TrackingCost, Q_proj=None, R_proj=None, P_proj=None):
+    def __init__(self, system: DiscreteSystem, cost: TrackingCost, Q_proj=None, R_proj=None, P_proj=None,
+                 S_proj=None):
         self.system = system
         self.cost_fn = cost
         N, nx, nU = cost.N, system.nx, system.nU
@@ -46,6 +47,7 @@ class DiscreteProblem:
         self.Q_proj = _weights(cost.Q if Q_proj is None else Q_proj, N, nx, "Q_proj")
         self.R_proj = _weights(R, N, nU, "R_proj")
         self.P_proj = cost.P1 if P_proj is None else np.asarray(P_proj, float)
+        self.S_proj = (cost.S if Q_proj is None and R_proj is None else None) if S_proj is None else S_proj
 
     def cost(self, eta: DiscreteTrajectory) -> float:
         return self.cost_fn.value(eta.X, eta.U)
@@ -54,7 +56,7 @@ class DiscreteProblem:
         return self.system.linearize_full(eta)
 
     def projection_gains(self, eta, lin):
-        return riccati(lin.A, lin.B, self.Q_proj, self.R_proj, self.P_proj)["K"]
+        return riccati(lin.A, lin.B, self.Q_proj, self.R_proj, self.P_proj, S=self.S_proj)["K"]
 
     def adjoint(self, eta, lin, K):
         """Closed-loop adjoint: ``z_N = m_X``,
@@ -71,13 +73,13 @@ class DiscreteProblem:
             Q, R, P = np.eye(nx), np.eye(nU), np.eye(nx)
             S = None
         elif method == "quasi-newton":
-            Q, R, P, S = c.Q, c.R, c.P1, None
+            Q, R, P, S = c.Q, c.R, c.P1, c.S
         elif method == "newton":
             z = self.adjoint(eta, lin, K)
             fXX, fXU, fUU = self.system.second_derivatives(lin, z[1:])
             Q = c.Q + 0.5 * (fXX + np.swapaxes(fXX, 1, 2))
             R = c.R + 0.5 * (fUU + np.swapaxes(fUU, 1, 2))
-            S, P = fXU, c.P1
+            S, P = (fXU if c.S is None else fXU + c.S), c.P1
         else:
             raise ValueError(f"unknown descent method {method!r}")
         sol = riccati(A, B, Q, R, P, S=S, a=a, b=b, r_N=rN)

@@ -192,10 +192,13 @@ def load_result(path: str | Path) -> PlaybackResult:
             X = _float(z["X"], fname, "X", (n1, nx))
             U = _float(z["U"], fname, "U", (n1 - 1, nu))
             K = _float(z["K"], fname, "K", (n1 - 1, nu, nx))
+            # the optimizer names its discrete inputs rho_<kinematic name> (rho_k = q^K_(k+1))
+            inames = [n[4:] if n.startswith("rho_") and n[4:] in knames else n for n in inames]
             for n in inames:
                 if n not in knames:
                     raise ResultFileError(f"{fname}: input_names: {n!r} is not a kinematic name "
-                                          "(inputs are kinematic set-points)")
+                                          "(a stand plays kinematic set-points only; force inputs "
+                                          "cannot be played)")
             rho = q[1:, [cnames.index(n) for n in inames]]
             dev = float(np.max(np.abs(U - rho)))
             if dev > 1e-6:
