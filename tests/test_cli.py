@@ -34,6 +34,9 @@ def test_optimize_short_clip(tmp_path):
     assert len(r["history_cost"]) == meta["iterations"]
     assert np.all(np.diff(r["history_cost"]) <= 0)
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no partial directory left
+    for name in ("fig3_cost.png", "fig4_angles.png", "fig5_strings.png", "fig6_snapshots.png", "recording.rrd"):
+        assert (out / name).stat().st_size > 1000, name
+    assert (out / "fig3_cost.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_bad_model_file_exits_2(tmp_path, capsys):

@@ -86,6 +86,8 @@ def cmd_simulate(args):
 def cmd_optimize(args):
     from .animation import load_mapping, read_animation
     from .animation.mapping import desired_trajectory
+    from .log.figures import figure_writers
+    from .log.rerun_log import IterationLog, write_recording
     from .log.results import write_run
     from .pipeline import run_tracking
 
@@ -104,15 +106,17 @@ def cmd_optimize(args):
     _say(args, f"desired trajectory: {desired.N} steps of {args.dt} s from {anim_path.name} via {map_path.name}")
 
     def progress(rec, problem, eta):
+        fb = f"  (fallback from {rec.fallbacks[0].split(':')[0]})" if rec.fallbacks else ""
         _say(args, f"  iter {rec.iteration:3d}  {rec.method:12s}  cost {rec.cost:12.6g}  "
                    f"Dg.z {rec.dgz:11.3e}  step {rec.step:.3g}  backtracks {rec.backtracks}  "
-                   f"{rec.time * 1e3:7.1f} ms")
+                   f"{rec.time * 1e3:7.1f} ms{fb}")
 
     import warnings
 
+    log = IterationLog()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run = run_tracking(m, desired, args.dt, max_iter=args.max_iter, observers=[progress])
+        run = run_tracking(m, desired, args.dt, max_iter=args.max_iter, observers=[progress, log])
     res = run.result
     sysd = run.system
     X, U = res.trajectory.X, res.trajectory.U
@@ -130,7 +134,9 @@ def cmd_optimize(args):
             "iterations": res.iterations, "converged": res.converged, "message": res.message,
             "final_cost": res.cost, "initial_cost": float(run.cost.value(run.eta0.X, run.eta0.U)),
             "optimizer_time_s": res.total_time, "backend": m.kernels().backend, "version": __version__}
-    out = write_run(args.out, arrays, meta)
+    extra = {} if args.no_figures else figure_writers(arrays, m, meta)
+    extra["recording.rrd"] = lambda p: write_recording(p, arrays, m, history=log, meta=meta)
+    out = write_run(args.out, arrays, meta, extra_files=extra)
     _say(args, f"{'converged' if res.converged else 'NOT converged'} ({res.message}) after {res.iterations} "
                f"iterations in {res.total_time:.3f} s of optimizer time; cost "
                f"{meta['initial_cost']:.6g} -> {res.cost:.6g}; wrote {out}")
@@ -160,6 +166,7 @@ def build_parser():
     s.add_argument("--duration", type=float, default=None, help="seconds of animation to use (default: all)")
     s.add_argument("--max-iter", type=int, default=100)
     s.add_argument("--out", default="out/optimize", help="output directory (default out/optimize)")
+    s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     common(s)
     s = sub.add_parser("simulate", help="simulate a model with its kinematic inputs held")
     s.add_argument("model", nargs="?", help="model file (default: models/marionette_arm.toml)")
