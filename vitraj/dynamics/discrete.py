@@ -121,8 +121,12 @@ class DiscreteSystem:
             U[k] = mu[k] + K[k] @ (alpha[k] - X[k])
             q1, p1, _ = self.split_state(X[k])
             u1, rho1 = self.split_input(U[k])
-            guess = q1 if k == 0 else 2 * q1 - X[k - 1, :self.nq]
-            q2, p2, lam[k] = self.vi._step_numpy(k, q1, p1, u1, rho1, guess, lam_prev)
+            # as the C runtime: first from the curve's next configuration, then extrapolated
+            try:
+                q2, p2, lam[k] = self.vi._step_numpy(k, q1, p1, u1, rho1, alpha[k + 1, :self.nq], lam_prev)
+            except ConvergenceError:
+                guess = q1 if k == 0 else 2 * q1 - X[k - 1, :self.nq]
+                q2, p2, lam[k] = self.vi._step_numpy(k, q1, p1, u1, rho1, guess, lam_prev)
             lam_prev = lam[k]
             X[k + 1] = np.concatenate([q2, p2, (rho1 - q1[self.K]) / self.dt])
         return DiscreteTrajectory(X, U, lam)

@@ -5,9 +5,12 @@ linearization, time-varying DLQR projection gains and the discrete LQ descent pr
 Tangent space: ``z_{k+1} = A_k z_k + B_k v_k``, ``z_0 = 0``. Descent models
 (algorithms.md §4): steepest ``Q = R = I``; quasi-Newton: the cost Hessians; Newton:
 ``Q_k = l_XX + z_{k+1}.f_XX``, ``S_k = z_{k+1}.f_XU``, ``R_k = l_UU + z_{k+1}.f_UU`` with
-the closed-loop adjoint ``z`` of :meth:`DiscreteProblem.adjoint`. When ``Gamma_k`` of the
-LQ problem is not positive definite, :class:`~vitraj.control.NotPositiveDefiniteError`
-makes the loop fall back to a lower order. With the cost's ½
+the closed-loop adjoint ``z`` of :meth:`DiscreteProblem.adjoint`. When that model is not
+positive definite on the tangent space (a ``Gamma_k`` of the LQ problem is not), the
+dynamics' curvature terms ``z.f`` are scaled by ``theta = 1/2, 1/4, ...`` down to
+``newton_min_theta`` (recorded as a fallback note); below that,
+:class:`~vitraj.control.NotPositiveDefiniteError` makes the loop fall back to
+quasi-Newton. With the cost's ½
 convention, ``Dg.zeta = sum_k (a_k.z_k + b_k.v_k) + r_N.z_N`` where ``a, b, r_N`` are
 the cost gradients of :class:`~vitraj.optimize.cost.TrackingCost`.
 """
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..control import NotPositiveDefiniteError
 from ..control.fast import closed_loop_adjoint, riccati
 from ..dynamics.discrete import DiscreteSystem, DiscreteTrajectory
 from ..dynamics.vi import project_configuration
@@ -47,7 +51,11 @@ class DiscreteProblem:
         self.Q_proj = _weights(cost.Q if Q_proj is None else Q_proj, N, nx, "Q_proj")
         self.R_proj = _weights(R, N, nU, "R_proj")
         self.P_proj = cost.P1 if P_proj is None else np.asarray(P_proj, float)
+        self.notes = []  # partial fallbacks inside a method, collected by the loop
         self.S_proj = (cost.S if Q_proj is None and R_proj is None else None) if S_proj is None else S_proj
+
+    #: smallest fraction of the dynamics' curvature a Newton direction may keep
+    newton_min_theta = 1.0 / 64
 
     def cost(self, eta: DiscreteTrajectory) -> float:
         return self.cost_fn.value(eta.X, eta.U)
@@ -77,9 +85,29 @@ class DiscreteProblem:
         elif method == "newton":
             z = self.adjoint(eta, lin, K)
             fXX, fXU, fUU = self.system.second_derivatives(lin, z[1:])
-            Q = c.Q + 0.5 * (fXX + np.swapaxes(fXX, 1, 2))
-            R = c.R + 0.5 * (fUU + np.swapaxes(fUU, 1, 2))
-            S, P = (fXU if c.S is None else fXU + c.S), c.P1
+            fXX = 0.5 * (fXX + np.swapaxes(fXX, 1, 2))
+            fUU = 0.5 * (fUU + np.swapaxes(fUU, 1, 2))
+            S0 = 0.0 if c.S is None else c.S
+            # Exact Newton (theta = 1) when its model is positive definite on the tangent
+            # space; otherwise the dynamics' curvature is scaled by theta = 1/2, 1/4, ...
+            # (between Newton and quasi-Newton), the largest that is; recorded.
+            theta, first_error = 1.0, None
+            while True:
+                try:
+                    sol = riccati(A, B, c.Q + theta * fXX, c.R + theta * fUU, c.P1, S=S0 + theta * fXU,
+                                  a=a, b=b, r_N=rN)
+                    break
+                except NotPositiveDefiniteError as exc:
+                    first_error = first_error or exc
+                    theta *= 0.5
+                    if theta < self.newton_min_theta:
+                        raise first_error
+            self.newton_theta = theta
+            if theta < 1.0:
+                self.notes.append(f"newton: {first_error}; dynamics curvature scaled by {theta:g}")
+            dX, dU = sol["dX"], sol["dU"]
+            dgz = float(np.einsum("ni,ni->", a, dX[:-1]) + np.einsum("ni,ni->", b, dU) + rN @ dX[-1])
+            return (dX, dU), dgz
         else:
             raise ValueError(f"unknown descent method {method!r}")
         sol = riccati(A, B, Q, R, P, S=S, a=a, b=b, r_N=rN)

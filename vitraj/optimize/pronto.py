@@ -129,7 +129,7 @@ class Schedule:
         return self.spec[-1][0]
 
 
-def optimize(problem, eta0, schedule="quasi-newton", max_iter=50, atol=1e-9, rtol=1e-12,
+def optimize(problem, eta0, schedule="quasi-newton", max_iter=50, atol=1e-9, rtol=1e-8,
              armijo_alpha=1e-4, armijo_beta=0.7, max_backtracks=30, observers=()):
     """Minimize ``g(xi) = h(P(xi))`` from the admissible trajectory ``eta0``.
 
@@ -141,7 +141,9 @@ def optimize(problem, eta0, schedule="quasi-newton", max_iter=50, atol=1e-9, rto
     schedule : str, list of (method, count), or Schedule
     max_iter : int
     atol, rtol : float
-        Stop when ``-Dg.zeta <= max(atol, rtol * g)``.
+        Stop when ``-Dg.zeta <= max(atol, rtol * g)``: the model's predicted decrease
+        (``-Dg.zeta / 2`` for a Newton step) is negligible in absolute terms or relative
+        to the cost ``g``.
     armijo_alpha, armijo_beta : float
         Sufficient-decrease parameter and backtracking factor, both in (0, 1).
     max_backtracks : int
@@ -173,7 +175,12 @@ def optimize(problem, eta0, schedule="quasi-newton", max_iter=50, atol=1e-9, rto
         zeta = dgz = None
         for method in METHOD_ORDER[:METHOD_ORDER.index(wanted) + 1][::-1]:
             try:
+                notes = getattr(problem, "notes", None)
+                if notes is not None:
+                    notes.clear()
                 zeta, dgz = problem.descent(eta, lin, gains, method)
+                if notes:
+                    fallbacks.extend(notes)
                 if not dgz < 0:
                     raise NotDescentError(f"Dg.zeta = {dgz:.3e} >= 0")
                 break

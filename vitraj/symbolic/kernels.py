@@ -41,7 +41,7 @@ import numpy as np
 
 from . import codegen, derive
 
-GENERATOR_VERSION = "5"
+GENERATOR_VERSION = "6"
 _RUNTIME = Path(__file__).with_name("vi_runtime.c")
 
 

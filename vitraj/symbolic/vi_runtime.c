@@ -194,14 +194,19 @@ int vt_project(double dt, long steps, const double *alpha, const double *mu, con
             for (int i = 0; i < NX; ++i) s += Kk[r * NX + i] * e[i];
             uk[r] = s;
         }
-        /* initial guess: constant-velocity extrapolation */
-        if (k > 0) {
-            for (int i = 0; i < NQ; ++i) x2[i] = 2.0 * xk[i] - xk[i - NX];
-            for (int c = 0; c < NC; ++c) lam[k * NC1 + c] = lam[(k - 1) * NC1 + c];
-        } else {
-            for (int i = 0; i < NQ; ++i) x2[i] = xk[i];
-        }
+        /* initial guess: the curve's own next configuration alpha_{k+1} (the projection
+         * tracks it, and for a small line-search step it is nearly the solution);
+         * on failure, retry from constant-velocity extrapolation */
+        double lam0[NC1];
+        if (k > 0) for (int c = 0; c < NC; ++c) lam[k * NC1 + c] = lam[(k - 1) * NC1 + c];
+        for (int c = 0; c < NC; ++c) lam0[c] = lam[k * NC1 + c];
+        for (int i = 0; i < NQ; ++i) x2[i] = alpha[(k + 1) * NX + i];
         int st = vt_step(dt, xk, xk + NQ, uk, uk + NU, x2, x2 + NQ, lam + k * NC1, tol, max_iter, &res, &iters);
+        if (st != VT_OK) {
+            for (int c = 0; c < NC; ++c) lam[k * NC1 + c] = lam0[c];
+            for (int i = 0; i < NQ; ++i) x2[i] = k > 0 ? 2.0 * xk[i] - xk[i - NX] : xk[i];
+            st = vt_step(dt, xk, xk + NQ, uk, uk + NU, x2, x2 + NQ, lam + k * NC1, tol, max_iter, &res, &iters);
+        }
         if (st != VT_OK) {
             info[0] = (double)k; info[1] = (double)iters; info[2] = res;
             return st;
