@@ -114,3 +114,21 @@ def test_batched_equals_single(model):
         one = k.lag2(Q[i], DQ[i])
         for key in one:
             np.testing.assert_array_equal(batch[key][i], one[key])
+
+
+def test_chunked_c_functions_agree(tmp_path, monkeypatch):
+    """Long programs are split into several C functions sharing a scratch array."""
+    from vitraj.symbolic import codegen
+    from vitraj.symbolic.kernels import get_kernels
+
+    monkeypatch.setenv("VITRAJ_CACHE", str(tmp_path))
+    monkeypatch.setattr(codegen, "C_CHUNK", 40)
+    model = builders.spatial_chain()
+    c = get_kernels(model, "c")
+    src = (c.level(2).path / "kernels.c").read_text()
+    assert "lag2_part3" in src and "lag2_W" in src
+    n = get_kernels(model, "numpy")
+    rng = np.random.default_rng(2)
+    Q, DQ = rng.uniform(-1, 1, (5, model.nq)), rng.uniform(-1, 1, (5, model.nq))
+    for key, val in c.lag2(Q, DQ).items():
+        np.testing.assert_allclose(val, n.lag2(Q, DQ)[key], rtol=1e-12, atol=1e-12)

@@ -1,9 +1,21 @@
 """Print :class:`~vitraj.symbolic.derive.Program` objects as C or numpy source.
 
-Both backends compute the same straight-line program. Before printing, common
-subexpressions inside each run of consecutive intermediates are eliminated with
-``sympy.cse`` (the derivation already shares the tree's structure, so cse only finds
-what is left, e.g. repeated products in dot products).
+Both backends compute the same straight-line program.
+
+* **cse.** For programs up to ``CSE_MAX_STATEMENTS`` statements, common
+  subexpressions inside each run of consecutive intermediates are eliminated with
+  ``sympy.cse``. The derivation already shares the tree's structure, so cse finds
+  little (about 4 % of the code on a 6-link chain) at a cost that dominates code
+  generation for large models; above the threshold it is skipped.
+* **Printing.** Expressions are sympy trees; the node types the derivation produces
+  (sums, products, integer and half powers, sin, cos, numbers, symbols) are printed by
+  a small direct printer, anything else by sympy's C99 / numpy printers. This is ten
+  times faster than sympy's generic printers on these programs.
+* **Chunks (C).** A long program is split into functions of at most ``C_CHUNK``
+  statements, compiled as separate functions: compile time then grows linearly with
+  the program instead of super-linearly with one huge function. Intermediates used
+  across chunks live in a static scratch array (the kernels are not re-entrant across
+  threads).
 
 C: ``void NAME(const double *q, [const double *dq,] double *out)`` zeroes ``out`` and
 fills it; ``void NAME_batch(long n, ...)`` loops over ``n`` points stored row-major.
@@ -19,19 +31,81 @@ from sympy.printing.c import C99CodePrinter
 from sympy.printing.numpy import NumPyPrinter
 
 CSE_CHUNK = 400  # intermediates per cse call: bounded cost on large programs
+CSE_MAX_STATEMENTS = 2000
+C_CHUNK = 3000
 
 
-class _CPrinter(C99CodePrinter):
-    def _print_Pow(self, expr):
-        b, e = expr.as_base_exp()
-        if e.is_Integer and 1 < int(e) <= 4:
-            s = self.parenthesize(b, 100)
-            return "(" + "*".join([s] * int(e)) + ")"
-        if e == -1:
-            return f"(1.0/{self.parenthesize(b, 100)})"
-        if e == sp.Rational(1, 2):
-            return f"sqrt({self._print(b)})"
-        return super()._print_Pow(expr)
+# ---------------------------------------------------------------- printing
+class _Printer:
+    """Direct printer for the expression forms the derivation emits."""
+
+    def __init__(self, lang):
+        self.lang = lang
+        self.fallback = C99CodePrinter() if lang == "c" else NumPyPrinter({"fully_qualified_modules": True})
+        self.fn = {"c": {"sin": "sin", "cos": "cos", "sqrt": "sqrt"},
+                   "numpy": {"sin": "numpy.sin", "cos": "numpy.cos", "sqrt": "numpy.sqrt"}}[lang]
+
+    def num(self, x):
+        if x.is_Integer:
+            return f"{int(x)}.0" if self.lang == "c" else f"{int(x)}.0"
+        if x.is_Rational:
+            return f"({int(x.p)}.0/{int(x.q)}.0)"
+        return repr(float(x))
+
+    def __call__(self, e):
+        return self.p(e)
+
+    def p(self, e):
+        if e.is_Symbol:
+            return e.name
+        if e.is_Number:
+            s = self.num(e)
+            return f"({s})" if s.startswith("-") else s
+        if e.is_Add:
+            parts = []
+            for i, a in enumerate(e.args):
+                neg, body = self._split_sign(a)
+                if i == 0:
+                    parts.append(("-" if neg else "") + body)
+                else:
+                    parts.append((" - " if neg else " + ") + body)
+            return "(" + "".join(parts) + ")"
+        if e.is_Mul:
+            neg, body = self._split_sign(e)
+            return f"(-{body})" if neg else body
+        if e.is_Pow:
+            b, x = e.args
+            bs = self.p(b)
+            if x.is_Integer and 1 < int(x) <= 4:
+                return "(" + "*".join([bs] * int(x)) + ")"
+            if x == -1:
+                return f"(1.0/{bs})"
+            if x == sp.S.Half:
+                return f"{self.fn['sqrt']}({bs})"
+            if x == -sp.S.Half:
+                return f"(1.0/{self.fn['sqrt']}({bs}))"
+            if x.is_Integer and -4 <= int(x) < -1:
+                return "(1.0/(" + "*".join([bs] * (-int(x))) + "))"
+            return self.fallback.doprint(e)
+        if isinstance(e, (sp.sin, sp.cos)):
+            return f"{self.fn[type(e).__name__]}({self.p(e.args[0])})"
+        return self.fallback.doprint(e)
+
+    def _split_sign(self, a):
+        """(negative?, printed magnitude) of a term."""
+        if a.is_Number:
+            if a < 0:
+                return True, self.num(-a)
+            return False, self.num(a)
+        if a.is_Mul:
+            coeff, rest = a.as_coeff_Mul()
+            neg = coeff < 0
+            c = -coeff if neg else coeff
+            factors = [self.p(f) for f in sp.Mul.make_args(rest)]
+            if c != 1:
+                factors.insert(0, self.num(c))
+            return neg, "*".join(factors)
+        return False, self.p(a)
 
 
 def _with_cse(stmts):
@@ -76,31 +150,76 @@ def _with_cse(stmts):
     yield from flush()
 
 
+def _statements(prog, use_cse):
+    if use_cse and len(prog.stmts) <= CSE_MAX_STATEMENTS:
+        return list(_with_cse(prog.stmts))
+    return list(prog.stmts)
+
+
+# ---------------------------------------------------------------------- C
 def to_c(prog, use_cse=True) -> str:
-    p = _CPrinter()
-    args = ", ".join(f"const double *restrict {n}" for n, _ in prog.inputs)
-    lines = [f"void {prog.name}({args}, double *restrict out)", "{"]
-    lines.append(f"    for (int i = 0; i < {prog.size}; ++i) out[i] = 0.0;")
-    for name, size in prog.inputs:
-        for i in range(size):
-            lines.append(f"    const double {name}_{i} = {name}[{i}];")
-    lines.append("    (void)0;")
-    stmts = _with_cse(prog.stmts) if use_cse else prog.stmts
-    for st in stmts:
-        if st[0] == "let":
-            lines.append(f"    const double {st[1]} = {p.doprint(st[2])};")
-        else:
-            lines.append(f"    out[{st[1]}] += {p.doprint(st[2])};")
-    lines.append("}")
-    ptr = ", ".join(f"const double *{n}" for n, _ in prog.inputs)
-    calls = ", ".join(f"{n} + k * {s}" for n, s in prog.inputs)
+    pr = _Printer("c")
+    stmts = _statements(prog, use_cse)
+    inputs = prog.inputs
+    args = ", ".join(f"const double *restrict {n}" for n, _ in inputs)
+    loads = [f"    const double {n}_{i} = {n}[{i}];" for n, size in inputs for i in range(size)]
+    chunks = [stmts[i:i + C_CHUNK] for i in range(0, len(stmts), C_CHUNK)] or [[]]
+    lines = []
+    if len(chunks) == 1:
+        lines += [f"void {prog.name}({args}, double *restrict out)", "{",
+                  f"    for (int i = 0; i < {prog.size}; ++i) out[i] = 0.0;", *loads, "    (void)0;"]
+        for st in chunks[0]:
+            if st[0] == "let":
+                lines.append(f"    const double {st[1].name} = {pr(st[2])};")
+            else:
+                lines.append(f"    out[{st[1]}] += {pr(st[2])};")
+        lines.append("}")
+    else:
+        # intermediates that cross a chunk boundary go to the scratch array W
+        defined_in, shared = {}, {}
+        for ci, ch in enumerate(chunks):
+            for st in ch:
+                if st[0] == "let":
+                    defined_in[st[1]] = ci
+        for ci, ch in enumerate(chunks):
+            for st in ch:
+                for s in st[2].free_symbols:
+                    if s in defined_in and defined_in[s] != ci and s not in shared:
+                        shared[s] = len(shared)
+        W = f"{prog.name}_W"
+        lines.append(f"static double {W}[{max(1, len(shared))}];")
+        for ci, ch in enumerate(chunks):
+            used = set()
+            for st in ch:
+                used |= {s for s in st[2].free_symbols}
+            lines += [f"static void {prog.name}_part{ci}({args}, double *restrict out)", "{"]
+            lines += [ld for ld in loads if ld.split()[2] in {s.name for s in used}]
+            for s in sorted((s for s in used if s in shared and defined_in[s] != ci), key=lambda s: shared[s]):
+                lines.append(f"    const double {s.name} = {W}[{shared[s]}];")
+            lines.append("    (void)0;")
+            for st in ch:
+                if st[0] == "let":
+                    lines.append(f"    const double {st[1].name} = {pr(st[2])};")
+                    if st[1] in shared:
+                        lines.append(f"    {W}[{shared[st[1]]}] = {st[1].name};")
+                else:
+                    lines.append(f"    out[{st[1]}] += {pr(st[2])};")
+            lines.append("}")
+        call = ", ".join(n for n, _ in inputs)
+        lines += [f"void {prog.name}({args}, double *restrict out)", "{",
+                  f"    for (int i = 0; i < {prog.size}; ++i) out[i] = 0.0;"]
+        lines += [f"    {prog.name}_part{ci}({call}, out);" for ci in range(len(chunks))]
+        lines.append("}")
+    ptr = ", ".join(f"const double *{n}" for n, _ in inputs)
+    calls = ", ".join(f"{n} + k * {s}" for n, s in inputs)
     lines += [f"void {prog.name}_batch(long n, {ptr}, double *out)", "{",
               f"    for (long k = 0; k < n; ++k) {prog.name}({calls}, out + k * {prog.size});", "}", ""]
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------ numpy
 def to_numpy(prog, use_cse=True) -> str:
-    p = NumPyPrinter({"fully_qualified_modules": True})
+    pr = _Printer("numpy")
     args = ", ".join(n for n, _ in prog.inputs)
     first = prog.inputs[0][0]
     lines = [f"def {prog.name}({args}):",
@@ -108,12 +227,11 @@ def to_numpy(prog, use_cse=True) -> str:
     for name, size in prog.inputs:
         for i in range(size):
             lines.append(f"    {name}_{i} = {name}[:, {i}]")
-    stmts = _with_cse(prog.stmts) if use_cse else prog.stmts
-    for st in stmts:
+    for st in _statements(prog, use_cse):
         if st[0] == "let":
-            lines.append(f"    {st[1]} = {p.doprint(st[2])}")
+            lines.append(f"    {st[1].name} = {pr(st[2])}")
         else:
-            lines.append(f"    out[:, {st[1]}] += {p.doprint(st[2])}")
+            lines.append(f"    out[:, {st[1]}] += {pr(st[2])}")
     lines.append("    return out")
     lines.append("")
     return "\n".join(lines)

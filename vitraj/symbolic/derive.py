@@ -75,6 +75,7 @@ class Program:
         return s
 
     def acc(self, block: str, index: tuple, expr):
+        expr = sp.sympify(expr)
         if expr == 0:
             return
         shape = self.outputs[block]

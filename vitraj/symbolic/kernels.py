@@ -41,7 +41,7 @@ import numpy as np
 
 from . import codegen, derive
 
-GENERATOR_VERSION = "6"
+GENERATOR_VERSION = "7"
 _RUNTIME = Path(__file__).with_name("vi_runtime.c")
 
 
@@ -112,7 +112,7 @@ def _generate(model, level: int, backend: str, dest: Path) -> dict:
         info["timings"]["print_s"] = time.perf_counter() - t1
         t2 = time.perf_counter()
         nstmts = sum(len(p.stmts) for p in progs)
-        opt = "-O2" if nstmts < 60000 else "-O1"
+        opt = "-O2"
         cc = find_compiler()
         cmd = [cc, opt, "-shared", "-fPIC", "-std=c99", "-o", str(dest / "kernels.so"),
                str(dest / "kernels.c"), "-lm"]
