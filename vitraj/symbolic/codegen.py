@@ -13,8 +13,9 @@ Both backends compute the same straight-line program.
   times faster than sympy's generic printers on these programs.
 * **Chunks (C).** A long program is split into functions of at most ``C_CHUNK``
   statements, compiled as separate functions: compile time then grows linearly with
-  the program instead of super-linearly with one huge function. Intermediates used
-  across chunks live in a static scratch array (the kernels are not re-entrant across
+  the program instead of super-linearly with one huge function, and the chunks are
+  spread over several translation units compiled in parallel. Intermediates used
+  across chunks live in a global scratch array (the kernels are not re-entrant across
   threads).
 
 C: ``void NAME(const double *q, [const double *dq,] double *out)`` zeroes ``out`` and
@@ -157,14 +158,17 @@ def _statements(prog, use_cse):
 
 
 # ---------------------------------------------------------------------- C
-def to_c(prog, use_cse=True) -> str:
+def to_c(prog, use_cse=True, units=1):
+    """C source of ``prog``: ``(main, parts)``. ``main`` holds the entry points;
+    ``parts`` (a list of ``units`` sources, empty for a single-chunk program) hold the
+    chunk functions, so that they can be compiled in parallel."""
     pr = _Printer("c")
     stmts = _statements(prog, use_cse)
     inputs = prog.inputs
     args = ", ".join(f"const double *restrict {n}" for n, _ in inputs)
     loads = [f"    const double {n}_{i} = {n}[{i}];" for n, size in inputs for i in range(size)]
     chunks = [stmts[i:i + C_CHUNK] for i in range(0, len(stmts), C_CHUNK)] or [[]]
-    lines = []
+    lines, parts = [], []
     if len(chunks) == 1:
         lines += [f"void {prog.name}({args}, double *restrict out)", "{",
                   f"    for (int i = 0; i < {prog.size}; ++i) out[i] = 0.0;", *loads, "    (void)0;"]
@@ -183,38 +187,44 @@ def to_c(prog, use_cse=True) -> str:
                     defined_in[st[1]] = ci
         for ci, ch in enumerate(chunks):
             for st in ch:
-                for s in st[2].free_symbols:
-                    if s in defined_in and defined_in[s] != ci and s not in shared:
-                        shared[s] = len(shared)
+                for s_ in st[2].free_symbols:
+                    if s_ in defined_in and defined_in[s_] != ci and s_ not in shared:
+                        shared[s_] = len(shared)
         W = f"{prog.name}_W"
-        lines.append(f"static double {W}[{max(1, len(shared))}];")
+        nunits = max(1, min(units, len(chunks)))
+        part_lines = [[f"extern double {W}[];"] for _ in range(nunits)]
         for ci, ch in enumerate(chunks):
             used = set()
             for st in ch:
-                used |= {s for s in st[2].free_symbols}
-            lines += [f"static void {prog.name}_part{ci}({args}, double *restrict out)", "{"]
-            lines += [ld for ld in loads if ld.split()[2] in {s.name for s in used}]
-            for s in sorted((s for s in used if s in shared and defined_in[s] != ci), key=lambda s: shared[s]):
-                lines.append(f"    const double {s.name} = {W}[{shared[s]}];")
-            lines.append("    (void)0;")
+                used |= st[2].free_symbols
+            names = {s_.name for s_ in used}
+            body = [f"void {prog.name}_part{ci}({args}, double *restrict out)", "{"]
+            body += [ld for ld in loads if ld.split()[2] in names]
+            for s_ in sorted((s_ for s_ in used if s_ in shared and defined_in[s_] != ci), key=lambda x: shared[x]):
+                body.append(f"    const double {s_.name} = {W}[{shared[s_]}];")
+            body.append("    (void)0;")
             for st in ch:
                 if st[0] == "let":
-                    lines.append(f"    const double {st[1].name} = {pr(st[2])};")
+                    body.append(f"    const double {st[1].name} = {pr(st[2])};")
                     if st[1] in shared:
-                        lines.append(f"    {W}[{shared[st[1]]}] = {st[1].name};")
+                        body.append(f"    {W}[{shared[st[1]]}] = {st[1].name};")
                 else:
-                    lines.append(f"    out[{st[1]}] += {pr(st[2])};")
-            lines.append("}")
+                    body.append(f"    out[{st[1]}] += {pr(st[2])};")
+            body.append("}")
+            part_lines[ci % nunits] += body
+        parts = ["#include <math.h>\n" + "\n".join(pl) + "\n" for pl in part_lines]
         call = ", ".join(n for n, _ in inputs)
+        lines.append(f"double {W}[{max(1, len(shared))}];")
+        lines += [f"void {prog.name}_part{ci}({args}, double *restrict out);" for ci in range(len(chunks))]
         lines += [f"void {prog.name}({args}, double *restrict out)", "{",
                   f"    for (int i = 0; i < {prog.size}; ++i) out[i] = 0.0;"]
         lines += [f"    {prog.name}_part{ci}({call}, out);" for ci in range(len(chunks))]
         lines.append("}")
     ptr = ", ".join(f"const double *{n}" for n, _ in inputs)
-    calls = ", ".join(f"{n} + k * {s}" for n, s in inputs)
+    calls = ", ".join(f"{n} + k * {s_}" for n, s_ in inputs)
     lines += [f"void {prog.name}_batch(long n, {ptr}, double *out)", "{",
               f"    for (long k = 0; k < n; ++k) {prog.name}({calls}, out + k * {prog.size});", "}", ""]
-    return "\n".join(lines)
+    return "\n".join(lines), parts
 
 
 # ------------------------------------------------------------------ numpy

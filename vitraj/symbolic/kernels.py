@@ -41,7 +41,7 @@ import numpy as np
 
 from . import codegen, derive
 
-GENERATOR_VERSION = "7"
+GENERATOR_VERSION = "8"
 _RUNTIME = Path(__file__).with_name("vi_runtime.c")
 
 
@@ -105,28 +105,53 @@ def _generate(model, level: int, backend: str, dest: Path) -> dict:
     (dest / "kernels_np.py").write_text(np_src)
     info["files"]["kernels_np.py"] = _sha(dest / "kernels_np.py")
     if backend == "c":
-        src = _c_header(model, progs) + "\n".join(codegen.to_c(p) for p in progs)
+        units = max(1, min(4, os.cpu_count() or 1))
+        mains, parts = [], [[] for _ in range(units)]
+        for p in progs:
+            main, ps = codegen.to_c(p, units=units)
+            mains.append(main)
+            for j, src_j in enumerate(ps):
+                parts[j].append(src_j)
+        src = _c_header(model, progs) + "\n".join(mains)
         if level == 2:
             src += "\n" + _RUNTIME.read_text()
-        (dest / "kernels.c").write_text(src)
+        sources = {"kernels.c": src}
+        for j, pj in enumerate(parts):
+            if pj:
+                sources[f"kernels_part{j}.c"] = "\n".join(pj)
+        for name, text in sources.items():
+            (dest / name).write_text(text)
         info["timings"]["print_s"] = time.perf_counter() - t1
         t2 = time.perf_counter()
-        nstmts = sum(len(p.stmts) for p in progs)
-        opt = "-O2"
-        cc = find_compiler()
-        cmd = [cc, opt, "-shared", "-fPIC", "-std=c99", "-o", str(dest / "kernels.so"),
-               str(dest / "kernels.c"), "-lm"]
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0:
-            raise RuntimeError(f"C compilation failed ({' '.join(cmd)}):\n{r.stderr[-4000:]}")
+        _compile(dest, list(sources), units)
         info["timings"]["compile_s"] = time.perf_counter() - t2
-        info["files"]["kernels.c"] = _sha(dest / "kernels.c")
-        info["files"]["kernels.so"] = _sha(dest / "kernels.so")
+        for name in list(sources) + ["kernels.so"]:
+            info["files"][name] = _sha(dest / name)
     else:
         info["timings"]["print_s"] = time.perf_counter() - t1
     info["timings"]["total_s"] = time.perf_counter() - t0
     (dest / "manifest.json").write_text(json.dumps(info, indent=1))
     return info
+
+
+def _compile(dest: Path, sources, workers):
+    """Compile the sources to objects in parallel, then link ``kernels.so``."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cc = find_compiler()
+
+    def run(cmd):
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"C compilation failed ({' '.join(cmd)}):\n{r.stderr[-4000:]}")
+
+    objs = [str(dest / (Path(s).stem + ".o")) for s in sources]
+    cmds = [[cc, "-O2", "-fPIC", "-std=c99", "-c", "-o", o, str(dest / s)] for s, o in zip(sources, objs)]
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        list(ex.map(run, cmds))
+    run([cc, "-shared", "-o", str(dest / "kernels.so"), *objs, "-lm"])
+    for o in objs:
+        os.unlink(o)
 
 
 def _valid_entry(path: Path, model_hash: str, backend: str) -> dict | None:
@@ -135,6 +160,7 @@ def _valid_entry(path: Path, model_hash: str, backend: str) -> dict | None:
         if info.get("generator") != GENERATOR_VERSION or info.get("model_hash") != model_hash:
             return None
         needed = ["kernels_np.py"] + (["kernels.c", "kernels.so"] if backend == "c" else [])
+        needed += [n for n in info["files"] if n not in needed]
         for name in needed:
             if name not in info["files"] or _sha(path / name) != info["files"][name]:
                 return None
