@@ -70,7 +70,7 @@ def test_linear_system_one_iteration_reaches_kkt_optimum():
         beq[r] = c[k]
     KKT = np.block([[H, Aeq.T], [Aeq, np.zeros((len(beq), len(beq)))]])
     sol = np.linalg.solve(KKT, np.concatenate([-g, beq]))[:nz]
-    res = DiscreteProblem(sysd, cost).solve(eta0, schedule="quasi-newton", max_iter=5, atol=1e-10)
+    res = DiscreteProblem(sysd, cost).solve(eta0, schedule="newton", max_iter=5, atol=1e-10)
     assert res.converged
     assert res.history[0].step == 1.0 and res.iterations <= 2  # one Newton step, then the stop test
     X_opt = np.array([sol[ix(k)] for k in range(N + 1)])

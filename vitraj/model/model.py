@@ -62,11 +62,24 @@ def _finite(x, key, source, nonneg=False):
     return v
 
 
+class ConstraintList(tuple):
+    """The model's constraint elements (a tuple), also callable: ``model.constraints(q)``
+    evaluates ``h(q)`` (shape ``(nc,)`` or ``(N, nc)``)."""
+
+    def __new__(cls, items, model=None):
+        obj = super().__new__(cls, items)
+        obj._model = model
+        return obj
+
+    def __call__(self, q) -> np.ndarray:
+        return self._model.kernels().con1(np.asarray(q, float))["h"]
+
+
 class Model:
     """An immutable mechanism: a frame tree with bodies, forces and constraints.
 
     Build one with :class:`ModelBuilder` or :func:`vitraj.load_model`. Numeric
-    methods (``mass_matrix``, ``lagrangian``, ``constraints``) evaluate generated
+    methods (``mass_matrix``, ``lagrangian``, ``constraints(q)``) evaluate generated
     kernels, which are created on first use (see :attr:`kernels`).
 
     Attributes
@@ -89,7 +102,7 @@ class Model:
         self.force_inputs = tuple(force_inputs)
         self.config_springs = tuple(config_springs)
         self.point_springs = tuple(point_springs)
-        self.constraints = tuple(constraints)
+        self.constraints = ConstraintList(constraints, self)
         self._frame_index = {f.name: i for i, f in enumerate(self.frames)}
         self._config_index = {c.name: i for i, c in enumerate(self.configs)}
         self._kernels = {}
@@ -233,14 +246,9 @@ class Model:
         """``L = T - V`` (kinetic minus gravitational and spring potential), J."""
         return self.kernels().lag2(np.asarray(q, float), np.asarray(dq, float))["L"]
 
-    def constraints_value(self, q) -> np.ndarray:
-        """``h(q)``, shape (nc,)."""
-        return self.kernels().con(np.asarray(q, float))["h"]
-
-    # the issue's public name; ``constraints`` is the tuple of constraint elements,
-    # so the function form lives under ``constraint_values`` and ``h``.
-    constraint_values = constraints_value
-    h = constraints_value
+    def constraint_values(self, q) -> np.ndarray:
+        """``h(q)``, shape (nc,) (the same as calling ``model.constraints(q)``)."""
+        return self.constraints(q)
 
     def to_pinocchio(self):
         """The equivalent ``pinocchio.Model`` (see :func:`vitraj.model.pinocchio_io.to_pinocchio`)."""
