@@ -100,6 +100,7 @@ class OptimizationResult:
             "step": np.array([h.step for h in self.history]),
             "backtracks": np.array([h.backtracks for h in self.history], dtype=int),
             "time": np.array([h.time for h in self.history]),
+            "fallbacks": np.array(["; ".join(h.fallbacks) for h in self.history]),
         }
 
 
