@@ -589,7 +589,7 @@ class ContinuousProblem:
 
     def __init__(self, dynamics: ContinuousDynamics, cost: ContinuousTrackingCost, Q_proj=None,
                  R_proj=None, P_proj=None, knots=None, rtol=1e-8, atol=1e-10, method="DOP853",
-                 lq_rtol=1e-7, lq_atol=1e-9, lq_method="DOP853", project_knots=False,
+                 lq_rtol=1e-7, lq_atol=1e-9, lq_method="LSODA", project_knots=False,
                  max_nfev=500_000):
         self.dyn = dynamics
         self.cost_fn = cost
@@ -686,7 +686,11 @@ class ContinuousProblem:
             raise ValueError(f"unknown descent method {method!r}")
         t0 = time.perf_counter()
         try:
-            sol = solve_clq(al.A, al.B, Q, R, al.a, al.b, P, al.rT, eta.t[0], eta.t[-1], S_of_t=S, **self.lq)
+            with np.errstate(invalid="ignore", over="ignore"):
+                if method == "newton":
+                    self._check_definite(al, Q, R, S, P, eta)
+                sol = solve_clq(al.A, al.B, Q, R, al.a, al.b, P, al.rT, eta.t[0], eta.t[-1], S_of_t=S,
+                                **self.lq)
         except NotPositiveDefiniteError:
             raise
         except RuntimeError as exc:  # integration failure: a Riccati finite escape
@@ -700,6 +704,23 @@ class ContinuousProblem:
             raise np.linalg.LinAlgError(f"{method} LQ problem: non-finite solution")
         zdot = np.einsum("nij,nj->ni", lin.A, z) + np.einsum("nij,nj->ni", lin.B, v)
         return Direction(z, zdot, v, sol), float(sol.linear_cost)
+
+    def _check_definite(self, al, Q, R, S, P, eta):
+        """Raise :class:`NotPositiveDefiniteError` when the LQ model is not positive
+        definite on the tangent space, i.e. when its Riccati solution escapes to
+        infinity (a conjugate point) on ``[0, T]``. Integrated backward alone, with an
+        event that stops as soon as ``P`` grows past any plausible size."""
+        c = self.cost_fn
+        bound = 1e8 * max(1.0, np.abs(P).max(), np.abs(c.Q).max(), 1.0 / np.abs(np.diag(c.R)).min())
+
+        def escape(t, y):
+            return bound - np.abs(y).max()
+        escape.terminal = True
+        ric = tv_clqr(al.A, al.B, Q, R, P, eta.t[0], eta.t[-1], S_of_t=S, events=escape, **self.lq)
+        if ric.ode.status == 1:
+            t = float(ric.ode.t[-1])
+            raise NotPositiveDefiniteError(f"the Newton model's Riccati solution escapes near t = {t:.4g} s "
+                                           "(not positive definite on the tangent space)", t=t)
 
     def step(self, eta, zeta: Direction, gamma) -> Curve:
         return Curve(eta.t, eta.x + gamma * zeta.z, eta.xdot + gamma * zeta.zdot, eta.u + gamma * zeta.v)
