@@ -34,7 +34,9 @@ from vitraj.pipeline import consistent_pose
 HERE = Path(__file__).resolve().parent
 MODELS = HERE.parent / "models"
 
-STANDING_3D = {"torso_z": 0.4, "head_string_x": 0.0, "head_string_y": 0.0,
+# standing with bent limbs (straight limbs under vertical strings are a singular pose)
+STANDING_3D = {"torso_z": 0.4, "l_elbow": -0.3, "r_elbow": -0.3, "l_knee": 0.2, "r_knee": 0.2,
+               "l_shoulder_roll": 0.1, "r_shoulder_roll": -0.1, "neck_pitch": 0.1, "head_string_x": 0.0, "head_string_y": 0.0,
                "l_hand_string_x": 0.0, "l_hand_string_y": 0.13, "r_hand_string_x": 0.0, "r_hand_string_y": -0.13,
                "l_knee_string_x": 0.03, "l_knee_string_y": 0.06, "r_knee_string_x": 0.03, "r_knee_string_y": -0.06,
                "back_string_x": -0.05, "back_string_y": 0.0}
@@ -54,10 +56,9 @@ def start_pose(model):
     elif "right_x" in names:  # hung chain: string origins a little closer than the ends, so it sags
         n_links = sum(1 for n in names if n.startswith("theta"))
         q[names.index("right_x")] = 0.9 * 0.2 * n_links
-        for i, n in enumerate(names):
-            if n.startswith("theta") and n != "theta1":
-                q[i] = 0.02
     q = consistent_pose(model, q)
+    if "right_x" in names:
+        return q  # chains: released from the straight pose, they sag and swing
     try:  # start at rest in static equilibrium, so small string motions stay nearby
         q, _ = static_equilibrium(model, q)
     except ConvergenceError:
@@ -65,11 +66,19 @@ def start_pose(model):
     return q
 
 
-def string_inputs(model, q0, steps, dt, amplitude=0.02):
+def string_inputs(model, q0, steps, dt, amplitude=None):
+    """All strings moved together (a swaying control bar and a common length change):
+    independent motions of strings tied to one rigid body fight each other and soon ask
+    for an unreachable geometry."""
     t = np.arange(1, steps + 1) * dt
     K = model.kinematic_indices
-    phase = np.arange(len(K))
-    return q0[K] + amplitude * (np.sin(2 * np.pi * 0.5 * t[:, None] + phase) - np.sin(phase))
+    names = [model.config_names[i] for i in K]
+    if amplitude is None:  # chains swing freely with their strings held
+        amplitude = 0.0 if "right_x" in names else 0.02
+    sway = np.array([1.0 if n.endswith("_x") else 0.5 if n.endswith("_y") else 0.0 for n in names])
+    length = np.array([1.0 if "length" in n else 0.0 for n in names])
+    s = np.sin(2 * np.pi * 0.5 * t)[:, None]
+    return q0[K] + amplitude * s * (sway + 0.5 * length)
 
 
 def time_it(fn, repeat=3):
@@ -90,6 +99,12 @@ def bench_model(model, steps=1000, dt=0.01, second=True, lin_steps=None):
     vi = MidpointVI(model, dt, tol=1e-10)
     q0 = start_pose(model)
     rho = string_inputs(model, q0, steps, dt)
+    try:
+        vi.simulate(q0, steps, rho=rho)
+    except ConvergenceError as exc:  # e.g. a long chain whipping: time the steps it can take
+        row["simulated_steps"] = exc.step
+        steps = exc.step
+        rho = rho[:steps]
     wall, tr = time_it(lambda: vi.simulate(q0, steps, rho=rho))
     row["steps_per_s"] = steps / wall
     row["max_constraint_residual"] = float(vi.constraint_residual(tr).max())

@@ -178,7 +178,8 @@ class DiscreteSystem:
         dR1dq1 = b["D1D1"][:, D, :].copy()
         dR1dq1[:, np.arange(nd), D] += c[D]
         if nc:
-            dR1dq1 -= np.einsum("nc,ncij->nij", lam, b["D2h1"])[:, D, :]
+            n_, nq_ = lam.shape[0], self.nq
+            dR1dq1 -= (lam[:, None, :] @ b["D2h1"].reshape(n_, nc, nq_ * nq_)).reshape(n_, nq_, nq_)[:, D, :]
         Rz[:, :nd, :nq] = dR1dq1
         Rz[:, :nd, nq:nq + nd] = np.eye(nd)
         Rz[:, :nd, nq + nd:nq + nd + nu] = self.dt * Bmat[D]
@@ -189,7 +190,7 @@ class DiscreteSystem:
         dq2[:, D, :] = dy[:, :nd, :]
         dq2[:, K, nq + nd + nu + np.arange(nk)] = 1.0
         # p2 = D2 L_d(q1, q2): direct q1 dependence plus through q2
-        dp2 = np.einsum("nij,njz->niz", b["D2D2"][:, D, :], dq2)
+        dp2 = b["D2D2"][:, D, :] @ dq2
         dp2[:, :, :nq] += b["D1D2"][:, D, :]
         dv2 = np.zeros((N, nk, npar))
         dv2[:, np.arange(nk), K] = -1.0 / self.dt
@@ -245,7 +246,7 @@ class DiscreteSystem:
         # multiplier mu = -J^{-T} Phi_y^T z; Phi_y^T z = (zq[D] + D2D2[D, D]^T zp, 0)
         D2D2 = lin.D2D2[sl]
         rhs = np.zeros((n, nd + nc))
-        rhs[:, :nd] = zq[:, D] + np.einsum("nij,ni->nj", D2D2[:, D][:, :, D], zp)
+        rhs[:, :nd] = zq[:, D] + (zp[:, None, :] @ D2D2[:, D][:, :, D])[:, 0, :]
         mu = -np.linalg.solve(np.swapaxes(lin.J[sl], 1, 2), rhs[..., None])[..., 0]
         mu1, mu2 = mu[:, :nd], mu[:, nd:]
         # psi(qm, v) = alpha.Lq + beta.Ldq from mu1.D1Ld + zp.D2Ld
@@ -256,9 +257,13 @@ class DiscreteSystem:
         qm, v = 0.5 * (q1 + q2), (q2 - q1) / dt
         l3 = kern.lag3(qm, v)
         Lqqq, Lqqdq, Lqdqdq = l3["Lqqq"], l3["Lqqdq"], l3["Lqdqdq"]
-        psi_qq = np.einsum("nk,nkab->nab", alpha, Lqqq) + np.einsum("nj,nabj->nab", beta, Lqqdq)
-        psi_qv = np.einsum("nk,nkab->nab", alpha, Lqqdq) + np.einsum("nj,najb->nab", beta, Lqdqdq)
-        psi_vv = np.einsum("nk,nkab->nab", alpha, Lqdqdq)
+        # contractions as batched matrix products (einsum's generic loops are slow here)
+        def first(w, T):  # sum_k w_k T[k, a, b]
+            return (w[:, None, :] @ T.reshape(n, nq, nq * nq)).reshape(n, nq, nq)
+
+        psi_qq = first(alpha, Lqqq) + (Lqqdq.reshape(n, nq * nq, nq) @ beta[:, :, None]).reshape(n, nq, nq)
+        psi_qv = first(alpha, Lqqdq) + first(beta, np.swapaxes(Lqdqdq, 1, 2))
+        psi_vv = first(alpha, Lqdqdq)
         H = np.zeros((n, 2 * nq, 2 * nq))
         H[:, :nq, :nq], H[:, :nq, nq:] = psi_qq, psi_qv
         H[:, nq:, :nq], H[:, nq:, nq:] = np.swapaxes(psi_qv, 1, 2), psi_vv
@@ -276,18 +281,19 @@ class DiscreteSystem:
             D3h1 = kern.con3(q1)["D3h"]
             D2h1 = kern.con2(q1)["D2h"]
             D2h2 = kern.con2(q2)["D2h"]
-            Hw[:, :nq, :nq] -= np.einsum("nc,ni,ncijk->njk", lam, w1, D3h1)
-            Hq1lam = -np.einsum("ni,ncij->njc", w1, D2h1)
+            coef = (lam[:, :, None] * w1[:, None, :]).reshape(n, 1, nc * nq)
+            Hw[:, :nq, :nq] -= (coef @ D3h1.reshape(n, nc * nq, nq * nq)).reshape(n, nq, nq)
+            Hq1lam = -np.swapaxes((w1[:, None, None, :] @ D2h1)[:, :, 0, :], 1, 2)
             Hw[:, :nq, 2 * nq:] = Hq1lam
             Hw[:, 2 * nq:, :nq] = np.swapaxes(Hq1lam, 1, 2)
-            Hw[:, nq:2 * nq, nq:2 * nq] += np.einsum("nc,ncij->nij", mu2, D2h2)
+            Hw[:, nq:2 * nq, nq:2 * nq] += (mu2[:, None, :] @ D2h2.reshape(n, nc, nq * nq)).reshape(n, nq, nq)
         # W = d(q1, q2, lam)/d(q1, p1, u1, rho)
         npar = nq + nd + nu + nk
         W = np.zeros((n, nw, npar))
         W[:, :nq, :nq] = I
         W[:, nq:2 * nq, :] = lin.dq2[sl]
         W[:, 2 * nq:, :] = lin.dy[sl][:, nd:, :]
-        Hx = np.einsum("nwa,nwv,nvb->nab", W, Hw, W)
+        Hx = np.swapaxes(W, 1, 2) @ (Hw @ W)
         fxx = np.zeros((n, self.nx, self.nx))
         fxx[:, :nq + nd, :nq + nd] = Hx[:, :nq + nd, :nq + nd]
         fxu = np.zeros((n, self.nx, self.nU))

@@ -298,26 +298,48 @@ def project_configuration(model, q, tol=1e-12, max_iter=50):
 
 
 def static_equilibrium(model, q, tol=1e-10, max_iter=100):
-    """Static equilibrium with kinematic variables fixed. Returns ``(q, lam)``."""
+    """Static equilibrium with the kinematic variables fixed, found from the guess ``q``:
+    ``dL/dq[D] + Dh[:, D]^T lam = 0`` (at rest, gravity and springs against the
+    constraint forces), ``h = 0``. Newton steps are halved until the residual norm
+    decreases, so the search moves to a nearby equilibrium instead of jumping to a far
+    one. Returns ``(q, lam)``; raises :class:`ConvergenceError` (step = -1)."""
     q = project_configuration(model, q)
     D = model.dynamic_indices
     k = model.kernels()
     nd, nc = model.nd, model.nc
-    lam = np.zeros(nc)
     z = np.zeros(model.nq)
-    res = np.inf
-    for it in range(max_iter):
+
+    def residual(q, lam):
         lg = k.lag2(q, z)
         c1 = k.con1(q)
-        c2 = k.con2(q)
         R = np.concatenate([lg["Lq"][D] + c1["Dh"][:, D].T @ lam, c1["h"]])
-        res = np.abs(R).max()
+        return R, lg, c1
+
+    # initial multipliers: least squares on the force balance at the guess
+    lg, c1 = k.lag2(q, z), k.con1(q)
+    lam = -np.linalg.lstsq(c1["Dh"][:, D].T, lg["Lq"][D], rcond=None)[0] if nc else np.zeros(0)
+    R, lg, c1 = residual(q, lam)
+    res = np.abs(R).max()
+    for it in range(max_iter):
         if res <= tol:
             return q, lam
+        c2 = k.con2(q)
         H = lg["Lqq"][np.ix_(D, D)] + np.einsum("c,cij->ij", lam, c2["D2h"])[np.ix_(D, D)]
         J = np.block([[H, c1["Dh"][:, D].T], [c1["Dh"][:, D], np.zeros((nc, nc))]])
         delta = np.linalg.lstsq(J, -R, rcond=None)[0]
-        # damped step: a static equilibrium search can overshoot on a pendulum's top
-        q[D] += delta[:nd]
-        lam = lam + delta[nd:]
+        t = 1.0
+        while t > 1e-4:
+            q_t = q.copy()
+            q_t[D] += t * delta[:nd]
+            lam_t = lam + t * delta[nd:]
+            R_t, lg_t, c1_t = residual(q_t, lam_t)
+            if np.abs(R_t).max() < res:
+                break
+            t *= 0.5
+        else:
+            break
+        q, lam, R, lg, c1 = q_t, lam_t, R_t, lg_t, c1_t
+        res = np.abs(R).max()
+    if res <= tol:
+        return q, lam
     raise ConvergenceError(-1, res, max_iter, "static equilibrium not found from this guess")
