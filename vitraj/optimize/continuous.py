@@ -583,14 +583,17 @@ class ContinuousProblem:
     project_knots : bool
         Project the stored knot states onto ``h = 0, Dh dq = 0`` after each
         projection (the drift before it is reported either way).
-    max_nfev : int
-        Evaluations of ``f`` after which a projection counts as failed.
+    max_nfev : int, optional
+        Evaluations of ``f`` after which a projection counts as failed (it left the
+        projection's domain, e.g. by tearing the arm off its string: the integrator then
+        creeps with ever smaller steps). Default: ``max(20000, 8 x`` the evaluations of
+        the last successful projection or simulation).
     """
 
     def __init__(self, dynamics: ContinuousDynamics, cost: ContinuousTrackingCost, Q_proj=None,
                  R_proj=None, P_proj=None, knots=None, rtol=1e-8, atol=1e-10, method="DOP853",
                  lq_rtol=1e-7, lq_atol=1e-9, lq_method="LSODA", project_knots=False,
-                 max_nfev=500_000):
+                 max_nfev=None):
         self.dyn = dynamics
         self.cost_fn = cost
         nx, nuc = dynamics.nx, dynamics.nuc
@@ -607,6 +610,7 @@ class ContinuousProblem:
         self.lq = dict(rtol=lq_rtol, atol=lq_atol, method=lq_method)
         self.project_knots = project_knots
         self.max_nfev = max_nfev
+        self._last_nfev = 0
         self.stats = {"projections": 0, "projection_time": 0.0, "lq_time": 0.0, "riccati_time": 0.0,
                       "linearize_time": 0.0, "newton_terms_time": 0.0}
 
@@ -740,8 +744,9 @@ class ContinuousProblem:
             u = w[i_mu:i_K] + w[i_K:].reshape(nuc, nx) @ (w[:nx] - x)
             return pf(x, u)[0]
 
-        X, nfev = _integrate(self.dyn, rhs, xi.alpha[0], xi.t, self.rtol, self.atol, self.method,
-                             self.max_nfev)
+        cap = self.max_nfev if self.max_nfev is not None else max(20_000, 8 * self._last_nfev)
+        X, nfev = _integrate(self.dyn, rhs, xi.alpha[0], xi.t, self.rtol, self.atol, self.method, cap)
+        self._last_nfev = nfev
         U = xi.mu + np.einsum("nij,nj->ni", K.K, xi.alpha - X)
         eta = _finish(self.dyn, xi.t, X, U, nfev, time.perf_counter() - t0, self.project_knots)
         self.stats["projections"] += 1
@@ -753,12 +758,16 @@ class ContinuousProblem:
         """Open-loop simulation on this problem's knots (see :func:`simulate`)."""
         opts = dict(rtol=self.rtol, atol=self.atol, method=self.method, project_knots=self.project_knots)
         opts.update(options)
-        return simulate(self.dyn, x0, self.knots, u, **opts)
+        traj = simulate(self.dyn, x0, self.knots, u, **opts)
+        self._last_nfev = max(self._last_nfev, traj.info["nfev"])
+        return traj
 
     def initial_trajectory(self, q0, dq0=None, u=None, accel=None) -> ContinuousTrajectory:
         """:func:`initial_trajectory` on this problem's knots and tolerances."""
-        return initial_trajectory(self.dyn, q0, self.knots, dq0, u, accel, rtol=self.rtol, atol=self.atol,
+        traj = initial_trajectory(self.dyn, q0, self.knots, dq0, u, accel, rtol=self.rtol, atol=self.atol,
                                   method=self.method, project_knots=self.project_knots)
+        self._last_nfev = max(self._last_nfev, traj.info["nfev"])
+        return traj
 
     def solve(self, eta0, **options):
         """Run :func:`~vitraj.optimize.pronto.optimize` on this problem."""
