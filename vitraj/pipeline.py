@@ -67,8 +67,8 @@ class TrackingRun:
     weights: dict
 
 
-def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocity_weight=1.0,
-                     input_weight=0.1, kinematic_acceleration_weight=1e-4, tol=1e-11):
+def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocity_weight=0.01,
+                     input_weight=1e-3, kinematic_acceleration_weight=1e-5, tol=1e-11):
     """Discrete system, tracking cost and initial trajectory for a desired trajectory.
 
     Weights (½ convention, :mod:`vitraj.optimize.cost`): each configuration its
