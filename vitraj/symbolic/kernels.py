@@ -202,11 +202,7 @@ class _Level:
     def __init__(self, model, level, backend):
         self.path, self.info, self.cached = _entry(model, level, backend)
         self.backend = backend
-        spec = importlib.util.spec_from_file_location(f"vitraj_kernels_{self.path.name}",
-                                                      self.path / "kernels_np.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        self.np_module = mod
+        self._np_module = None
         self.lib = None
         if backend == "c":
             # copy-free load; the file is immutable once in the cache
@@ -216,6 +212,18 @@ class _Level:
                 fn = getattr(self.lib, name + "_batch")
                 fn.argtypes = [ctypes.c_long] + [dp] * (len(meta["inputs"]) + 1)
                 fn.restype = None
+
+
+    @property
+    def np_module(self):
+        """The numpy kernels (imported on first use: the C backend never needs them)."""
+        if self._np_module is None:
+            spec = importlib.util.spec_from_file_location(f"vitraj_kernels_{self.path.name}",
+                                                          self.path / "kernels_np.py")
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            self._np_module = mod
+        return self._np_module
 
 
 def _ptr(a):
