@@ -266,6 +266,7 @@ def main(argv=None):
     ap.add_argument("--schedule", default="quasi-newton:2,newton",
                     help="method:count,... (the last without count), same for both optimizers")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap.add_argument("--verbose", action="store_true", help="print every iteration")
     args = ap.parse_args(argv)
     schedule = []
     for part in args.schedule.split(","):
@@ -274,6 +275,10 @@ def main(argv=None):
     dts = [float(x) for x in args.dts.split(",")]
     model = load_model(ROOT / "models/marionette_arm.toml")
     opts = dict(schedule=schedule, max_iter=args.max_iter, atol=1e-9, rtol=1e-10)
+    if args.verbose:
+        opts["observers"] = [lambda rec, problem, eta: print(
+            f"    {rec.iteration:3d} {rec.method:12s} cost {rec.cost:.6g} Dg.zeta {rec.dgz:.3e} step "
+            f"{rec.step:.3g} ({rec.backtracks} backtracks) {rec.time:.2f} s", flush=True)]
 
     rows = []
     t0 = time.perf_counter()

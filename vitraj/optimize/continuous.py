@@ -24,7 +24,14 @@ Conventions (stated here once)
   steepest (``Q = R = P = I``), quasi-Newton (the cost Hessians ``Q, R, P1``) or
   Newton (``Q + lam.f_xx``, ``S = lam.f_xu``, ``R + lam.f_uu``, ``P1``) with the
   costate of the closed loop ``lam' = -(A - B K)ᵀ lam - a + Kᵀ b``,
-  ``lam(T) = r_T``.
+  ``lam(T) = r_T``. A Newton model that is not positive definite on the tangent space
+  shows as a finite escape of its Riccati solution; the integration is stopped there
+  and :class:`~vitraj.control.NotPositiveDefiniteError` makes the loop fall back to
+  quasi-Newton. ``f`` is affine in ``u_c``, so ``lam.f_uu = 0``.
+* Failures of the projection (singular KKT matrix when a string tears the arm straight,
+  step-size collapse, too many evaluations) raise :class:`ProjectionError`, a
+  :class:`~vitraj.dynamics.vi.ConvergenceError`, which the line search counts as a
+  rejected step.
 
 Representation of trajectories
 ------------------------------
@@ -32,9 +39,11 @@ A trajectory is a continuous object, stored on a fixed grid of *knots*
 ``t_0 = 0 < ... < t_n = T`` (by default the desired trajectory's grid): the state is
 the C¹ cubic Hermite interpolant of the knot values with the exact slopes
 ``xdot_k = f(x_k, u_k)``; the input is the not-a-knot cubic spline of the knot values.
-The ODEs themselves (projection, Riccati, costate, LQ) are integrated with adaptive,
-error-controlled steps that do not depend on the knots; only their results are
-stored at the knots. Evaluate a trajectory anywhere with ``x_at(t)``, ``u_at(t)``, or
+The ODEs themselves (projection: DOP853; Riccati, costate, LQ: LSODA, which switches to
+BDF where the high-gain LQ closed loop is stiff) are integrated with adaptive,
+error-controlled steps that do not depend on the knots; only their results are stored
+at the knots. Features faster than the knot spacing (e.g. a string "whip") are not
+represented: refine the knots (``ContinuousProblem(knots=...)``) for such motions. Evaluate a trajectory anywhere with ``x_at(t)``, ``u_at(t)``, or
 sample it on a discrete grid with ``sample(times)``. The cost integral is evaluated
 exactly for these piecewise polynomials (4-point Gauss-Legendre on every interval
 between the knots of the trajectory and of the desired trajectory).
@@ -78,6 +87,12 @@ __all__ = [
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(4)
 _GL_X = 0.5 * (_GL_X + 1.0)
 _GL_W = 0.5 * _GL_W
+
+
+class _Escape(Exception):
+    def __init__(self, t):
+        super().__init__(t)
+        self.t = float(t)
 
 
 class ProjectionError(ConvergenceError):
@@ -689,12 +704,17 @@ class ContinuousProblem:
         else:
             raise ValueError(f"unknown descent method {method!r}")
         t0 = time.perf_counter()
+        opts = dict(self.lq)
+        if method == "newton":
+            opts["events"] = self._escape_event(P)
         try:
             with np.errstate(invalid="ignore", over="ignore"):
-                if method == "newton":
-                    self._check_definite(al, Q, R, S, P, eta)
                 sol = solve_clq(al.A, al.B, Q, R, al.a, al.b, P, al.rT, eta.t[0], eta.t[-1], S_of_t=S,
-                                **self.lq)
+                                **opts)
+        except _Escape as esc:
+            raise NotPositiveDefiniteError(
+                f"the Newton model's Riccati solution escapes near t = {esc.t:.4g} s (not positive "
+                "definite on the tangent space)", t=esc.t) from None
         except NotPositiveDefiniteError:
             raise
         except RuntimeError as exc:  # integration failure: a Riccati finite escape
@@ -709,22 +729,19 @@ class ContinuousProblem:
         zdot = np.einsum("nij,nj->ni", lin.A, z) + np.einsum("nij,nj->ni", lin.B, v)
         return Direction(z, zdot, v, sol), float(sol.linear_cost)
 
-    def _check_definite(self, al, Q, R, S, P, eta):
-        """Raise :class:`NotPositiveDefiniteError` when the LQ model is not positive
-        definite on the tangent space, i.e. when its Riccati solution escapes to
-        infinity (a conjugate point) on ``[0, T]``. Integrated backward alone, with an
-        event that stops as soon as ``P`` grows past any plausible size."""
+    def _escape_event(self, P):
+        """An ``events`` callable for the LQ integrations that aborts (raises
+        :class:`_Escape`) as soon as the solution grows past any plausible size: an
+        indefinite model shows as a finite escape of the Riccati solution (a conjugate
+        point), and stopping there avoids integrating toward the singularity."""
         c = self.cost_fn
         bound = 1e8 * max(1.0, np.abs(P).max(), np.abs(c.Q).max(), 1.0 / np.abs(np.diag(c.R)).min())
 
         def escape(t, y):
-            return bound - np.abs(y).max()
-        escape.terminal = True
-        ric = tv_clqr(al.A, al.B, Q, R, P, eta.t[0], eta.t[-1], S_of_t=S, events=escape, **self.lq)
-        if ric.ode.status == 1:
-            t = float(ric.ode.t[-1])
-            raise NotPositiveDefiniteError(f"the Newton model's Riccati solution escapes near t = {t:.4g} s "
-                                           "(not positive definite on the tangent space)", t=t)
+            if not np.abs(y).max() < bound:
+                raise _Escape(t)
+            return 1.0
+        return escape
 
     def step(self, eta, zeta: Direction, gamma) -> Curve:
         return Curve(eta.t, eta.x + gamma * zeta.z, eta.xdot + gamma * zeta.zdot, eta.u + gamma * zeta.v)
