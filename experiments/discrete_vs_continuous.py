@@ -267,7 +267,15 @@ def main(argv=None):
                     help="method:count,... (the last without count), same for both optimizers")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     ap.add_argument("--verbose", action="store_true", help="print every iteration")
+    ap.add_argument("--render", metavar="JSON", help="only re-render the markdown of a results file")
     args = ap.parse_args(argv)
+    if args.render:
+        data = json.loads(Path(args.render).read_text())
+        meta = data["meta"]
+        args.problem, args.schedule, args.rtol = meta["problem"], meta["schedule"], meta["continuous_rtol"]
+        args.out = str(Path(args.render).parent)
+        write(args, data["runs"], None, data["passive_energy"])
+        return
     schedule = []
     for part in args.schedule.split(","):
         name, _, count = part.partition(":")
@@ -341,8 +349,13 @@ def write(args, rows, dts, energy):
            "| max h | replay max err (rad) | E err vs replay (J) | max string acc (m/s²) |")
     lines = [f"# Discrete vs continuous PRONTO — {args.problem} problem, marionette arm, {T_FINAL:g} s", "",
              __doc__.split("\n\n", 1)[1].split("Run:")[0].strip(), "",
-             "Methods: one letter per accepted iteration (S steepest, Q quasi-Newton, N Newton), after "
-             "fallbacks.", "", hdr, "|" + "---|" * (hdr.count("|") - 1)]
+             "Columns: *methods* — one letter per accepted iteration (S steepest, Q quasi-Newton, N "
+             "Newton), after fallbacks; *J native* — the optimizer's own cost at its result; *J_c*, *J_c "
+             "replay*, *J_d(0.01)* — see above; *wall* — optimizer wall time (s); *max h* — largest "
+             "constraint residual |h| at the samples (squared-distance form, m²); *replay max err* — "
+             "largest difference of the joint angles between the result and its fine replay; *E err vs "
+             "replay* — largest difference of the energy T + V between the result and its replay; *max "
+             "string acc* — largest string acceleration the result uses.", "", hdr, "|" + "---|" * (hdr.count("|") - 1)]
     for r in rows:
         lines.append("| " + " | ".join([
             r["optimizer"], _fmt(r["dt"]), str(r["iterations"]), r["methods"] or "–", _fmt(r["converged"]),
