@@ -79,7 +79,8 @@ class IterationLog:
         self.records.append({"iteration": int(record.iteration), "cost": float(record.cost),
                              "dgz": float(record.dgz), "method": str(record.method),
                              "step": float(record.step), "backtracks": int(record.backtracks),
-                             "time": float(record.time)})
+                             "time": float(record.time),
+                             "fallbacks": "; ".join(getattr(record, "fallbacks", []) or [])})
 
     def __len__(self):
         return len(self.records)
@@ -90,7 +91,7 @@ class IterationLog:
         Returns
         -------
         dict of ndarray
-            Keys ``iteration, cost, dgz, method, step, backtracks, time`` (the
+            Keys ``iteration, cost, dgz, method, step, backtracks, time, fallbacks`` (the
             ``history_<field>`` arrays of ``result.npz`` without the prefix).
         """
         r = self.records
@@ -100,7 +101,8 @@ class IterationLog:
                 "method": np.array([x["method"] for x in r], dtype=str),
                 "step": np.array([x["step"] for x in r], dtype=float),
                 "backtracks": np.array([x["backtracks"] for x in r], dtype=np.int64),
-                "time": np.array([x["time"] for x in r], dtype=float)}
+                "time": np.array([x["time"] for x in r], dtype=float),
+                "fallbacks": np.array([x["fallbacks"] for x in r], dtype=str)}
 
 
 def _durations(t):

@@ -217,6 +217,9 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
             return outcome
         outcome.plan = plan
         cl = ClosedLoop(result, stand, plan, estimator, sensor_names) if closed_loop else None
+        # collect garbage now, not between enable and the first set-point: a full
+        # collection of a large heap can outlast the stand's watchdog
+        gc.collect()
         ack = _command(link, "E")
         if ack is None or ack.kind != "A":
             raise PlaybackFault(f"stand refused enable: {ack.fields if ack else 'no reply'}")
@@ -227,10 +230,12 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
         loop = RateLoop(rate, stand.max_consecutive_misses)
         if rt_priority is not None:
             old_sched = _set_fifo(rt_priority, rec)
-        gc.collect()
         gc_was_enabled = gc.isenabled()
         gc.disable()
         t0 = loop.start(time.monotonic() + 0.005)
+        # silence is counted from the start of the loop: the stand has just answered
+        # the enable command
+        link.last_rx = max(link.last_rx, t0)
         rec.header(axis_names=stand.axis_names, drives=stand.drives, sensor_names=sensor_names,
                    h=plan.h, rate=rate, n_ticks=plan.n_ticks, play_start=plan.play_start,
                    t_result0=float(result.t[0]), t_mono0=t0, port=port,
