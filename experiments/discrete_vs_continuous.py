@@ -288,7 +288,7 @@ def main(argv=None):
             f"    {rec.iteration:3d} {rec.method:12s} cost {rec.cost:.6g} Dg.zeta {rec.dgz:.3e} step "
             f"{rec.step:.3g} ({rec.backtracks} backtracks) {rec.time:.2f} s", flush=True)]
 
-    rows = []
+    rows, logged = [], []
     t0 = time.perf_counter()
     dyn, cprob, q0, _ = continuous_setup(args.problem, model, args.rtol)
     d_ref = discrete_setup(args.problem, model, 0.01, dyn)[:2]
@@ -304,6 +304,9 @@ def main(argv=None):
            "stats": dict(cprob.stats)}
     row.update(evaluate_continuous(dyn, cprob, res, d_ref))
     rows.append(row)
+    tg, qdg = desired_configurations(args.problem, model, dyn, 0.01)[:2]
+    logged.append(("continuous/", {"t": tg, "q": res.trajectory.sample(tg)[0][:, :model.nq], "qd": qdg},
+                   res.history_arrays(), res.cost))
     print(f"  {res.iterations} iterations ({row['methods']}), cost {res.cost:.6g}, {res.total_time:.2f} s, "
           f"{res.message}", flush=True)
     for dt in dts:
@@ -317,10 +320,44 @@ def main(argv=None):
                "history": _history(resd)}
         row.update(evaluate_discrete(dyn, cprob, system, cost, resd, d_ref))
         rows.append(row)
+        td, qdd = desired_configurations(args.problem, model, dyn, dt)[:2]
+        logged.append((f"discrete_dt{dt:g}/", {"t": td, "q": resd.trajectory.X[:, :model.nq], "qd": qdd},
+                       resd.history_arrays(), resd.cost))
         print(f"discrete dt={dt}: {resd.iterations} iterations ({row['methods']}), cost {resd.cost:.6g}, "
               f"{resd.total_time:.2f} s, {resd.message}", flush=True)
     energy = passive_energy(model, dts, args.rtol)
     write(args, rows, dts, energy)
+    write_figure_and_recording(args, model, logged)
+
+
+def write_figure_and_recording(args, model, logged):
+    """One rerun recording with every run (entity prefix = run), and a figure of the joint
+    angles of every run against the desired ones."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from vitraj.log.rerun_log import write_runs_recording
+
+    stem = Path(args.out) / f"discrete_vs_continuous_{args.problem}"
+    runs = [(prefix, arrays, hist, cost, {"command": "compare", "model": str(ROOT / "models/marionette_arm.toml")})
+            for prefix, arrays, hist, cost in logged]
+    info = write_runs_recording(stem.with_suffix(".rrd"), runs, model, name=f"discrete vs continuous ({args.problem})")
+    fig = Figure(figsize=(8, 6), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 1, sharex=True)
+    for j, (ax, name) in enumerate(zip(axes, model.dynamic_names)):
+        i = model.config_names.index(name)
+        t0, _, qd0 = logged[0][1]["t"], None, logged[0][1]["qd"]
+        ax.plot(t0, qd0[:, i], "--", color="tab:blue", lw=2, label="desired")
+        for prefix, arrays, _, _ in logged:
+            ax.plot(arrays["t"], arrays["q"][:, i], lw=1, label=prefix.rstrip("/"))
+        ax.set_ylabel(f"{name} [rad]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=3)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(f"Joint angles, discrete vs continuous ({args.problem})")
+    fig.savefig(stem.with_name(stem.name + "_angles.png"), dpi=110)
+    print(f"wrote {info['path']} ({len(info['runs'])} runs) and {stem.name}_angles.png")
 
 
 def _fmt(v, spec=".3g"):

@@ -266,3 +266,25 @@ def test_without_desired_trajectory(run, tmp_path):
     assert not [e for e in data if "desired" in e]
     assert data["/joints/elbow/optimized"]["rows"] == len(arrays["t"])
     assert "world/optimized/links" in info["entities"]
+
+
+def test_several_runs_share_one_recording(tmp_path):
+    """The comparison experiment logs every run into one recording, one prefix per run."""
+    from vitraj.log.rerun_log import write_runs_recording
+    from vitraj.model.files import load_model
+    from vitraj.pipeline import models_dir
+
+    model = load_model(models_dir() / "marionette_arm.toml")
+    t = np.linspace(0, 0.5, 11)
+    q = np.tile([0.3, 0.2, 0.5, 2.5], (11, 1)) + 0.01 * t[:, None]
+    hist = {"iteration": np.arange(2), "cost": np.array([2.0, 1.0]), "dgz": np.array([-1.0, -0.1]),
+            "method": np.array(["steepest", "newton"]), "step": np.ones(2), "backtracks": np.zeros(2, int),
+            "time": np.ones(2)}
+    runs = [(p, {"t": t, "q": q + k, "qd": q}, hist, 0.5, {"command": "compare"})
+            for k, p in enumerate(["continuous/", "discrete_dt0.01/"])]
+    info = write_runs_recording(tmp_path / "both.rrd", runs, model)
+    data = read_rrd(tmp_path / "both.rrd")
+    for p in ("continuous/", "discrete_dt0.01/"):
+        assert data[f"/{p}optimization/cost"]["rows"] == 3
+        assert data[f"/{p}world/optimized/links"]["rows"] == 11
+    assert set(info["runs"]) == {"continuous/", "discrete_dt0.01/"}

@@ -209,12 +209,72 @@ def write_recording(path, run, model=None, *, history=None, final_cost=None, met
         What was logged: ``path``, ``entities`` (entity path -> number of rows),
         ``dims``, ``iterations`` and ``samples`` (N + 1).
     """
+    return write_runs_recording(path, [("", run, history, final_cost, meta)], model, dims=dims, flip_y=flip_y,
+                                blueprint=blueprint, application_id=application_id, recording_id=recording_id)
+
+
+def write_runs_recording(path, runs, model=None, *, dims=None, flip_y=True, blueprint=True,
+                         application_id="vitraj", recording_id=None, name=None):
+    """Write several runs of one model into ONE rerun recording (``.rrd``).
+
+    Parameters
+    ----------
+    path : str or Path
+    runs : list of (prefix, run, history, final_cost, meta)
+        ``run``, ``history``, ``final_cost`` and ``meta`` as in :func:`write_recording`;
+        each run's entities are logged under ``prefix`` (e.g. ``"discrete_dt0.01/"``;
+        ``""`` for the plain layout of :func:`write_recording`).
+    model, dims, flip_y, blueprint, application_id, recording_id
+        As in :func:`write_recording` (the default blueprint is used only for a single
+        unprefixed run).
+    name : str, optional
+        Recording name.
+
+    Returns
+    -------
+    dict
+        ``path``, ``entities`` (entity path -> rows), ``dims``, and per prefix
+        ``iterations`` and ``samples``.
+    """
     import rerun as rr
     import rerun.blueprint as rrb
 
-    arrays, run_meta = load_run(run)
-    meta = dict(run_meta if meta is None else meta)
-    model = run_model(meta, model)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    rec = rr.RecordingStream(application_id, recording_id=recording_id, make_default=False,
+                             make_thread_default=False, send_properties=True)
+    entities, per_run, dims_used = {}, {}, None
+    single = len(runs) == 1 and runs[0][0] == ""
+    try:
+        for prefix, run, history, final_cost, meta in runs:
+            arrays, run_meta = load_run(run)
+            meta = dict(run_meta if meta is None else meta)
+            mdl = run_model(meta, model)
+            if dims_used is None:
+                # geometry dimension of the first run fixes the blueprint
+                probe = geometry(mdl, np.asarray(arrays["q"], float)[:1], dims=dims)
+                dims_used = probe.dims
+                rec.save(tmp, default_blueprint=_blueprint(rrb, dims_used) if (blueprint and single) else None)
+                rec.send_recording_name(name or f"{meta.get('command', 'run')} {mdl.name}")
+            info = _log_run(rec, rr, prefix, arrays, meta, mdl, history, final_cost, dims, flip_y)
+            entities.update(info["entities"])
+            per_run[prefix] = {"iterations": info["iterations"], "samples": info["samples"]}
+        rec.flush()
+    except BaseException:
+        rec.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise
+    rec.disconnect()
+    os.replace(tmp, path)
+    out = {"path": path, "entities": entities, "dims": dims_used, "runs": per_run}
+    if single:
+        out.update(per_run[""])
+    return out
+
+
+def _log_run(rec, rr, prefix, arrays, meta, model, history, final_cost, dims, flip_y):
+    """Log one run's entities under ``prefix`` into the open recording ``rec``."""
     hist = history_arrays(history if history is not None else arrays)
     if final_cost is None:
         final_cost = meta.get("final_cost")
@@ -232,77 +292,62 @@ def write_recording(path, run, model=None, *, history=None, final_cost=None, met
             a[..., 1] *= -1.0
     g_opt, g_des = both.rows(slice(0, n)), both.rows(slice(n, 2 * n))
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    rec = rr.RecordingStream(application_id, recording_id=recording_id, make_default=False,
-                             make_thread_default=False, send_properties=True)
     entities = {}
-    try:
-        rec.save(tmp, default_blueprint=_blueprint(rrb, both.dims) if blueprint else None)
-        rec.send_recording_name(f"{meta.get('command', 'run')} {model.name}")
-        props = {"model": model.name, "model_file": str(meta.get("model", "")), "samples": n,
-                 "dt": float(np.asarray(arrays.get("dt", t[1] - t[0] if n > 1 else 0.0))),
-                 "iterations": int(len(hist["cost"])), "dims": both.dims}
-        for k in ("converged", "message", "final_cost", "initial_cost", "method"):
-            if k in meta and meta[k] is not None:
-                props[k] = meta[k]
-        rec.send_property("vitraj", rr.AnyValues(**props))
+    props = {"model": model.name, "model_file": str(meta.get("model", "")), "samples": n,
+             "dt": float(np.asarray(arrays.get("dt", t[1] - t[0] if n > 1 else 0.0))),
+             "iterations": int(len(hist["cost"])), "dims": both.dims}
+    for k in ("converged", "message", "final_cost", "initial_cost", "method"):
+        if k in meta and meta[k] is not None:
+            props[k] = meta[k]
+    rec.send_property("vitraj" + ("_" + prefix.strip("/") if prefix else ""), rr.AnyValues(**props))
 
-        # ---- iteration timeline
-        it, cost = cost_series(hist, final_cost)
-        if it.size:
-            _series(rec, rr, "optimization/cost", rr.TimeColumn(ITERATION, sequence=it), cost, "cost",
-                    (255, 200, 60))
-            entities["optimization/cost"] = it.size
-        m = len(hist["cost"])
-        if m:
-            idx = rr.TimeColumn(ITERATION, sequence=np.asarray(hist["iteration"], np.int64))
-            for name, label, color in (("dgz", "Dg·ζ", (120, 200, 255)), ("step", "step length", (120, 255, 140)),
-                                       ("backtracks", "backtracks", (200, 200, 200))):
-                if len(hist[name]) == m:
-                    _series(rec, rr, f"optimization/{name}", idx, hist[name], label, color)
-                    entities[f"optimization/{name}"] = m
+    # ---- iteration timeline
+    it, cost = cost_series(hist, final_cost)
+    if it.size:
+        _series(rec, rr, prefix + "optimization/cost", rr.TimeColumn(ITERATION, sequence=it), cost, "cost",
+                (255, 200, 60))
+        entities[prefix + "optimization/cost"] = it.size
+    m = len(hist["cost"])
+    if m:
+        idx = rr.TimeColumn(ITERATION, sequence=np.asarray(hist["iteration"], np.int64))
+        for name, label, color in (("dgz", "Dg·ζ", (120, 200, 255)), ("step", "step length", (120, 255, 140)),
+                                   ("backtracks", "backtracks", (200, 200, 200))):
+            if len(hist[name]) == m:
+                _series(rec, rr, prefix + f"optimization/{name}", idx, hist[name], label, color)
+                entities[prefix + f"optimization/{name}"] = m
 
-        # ---- time timeline: geometry
-        layers = [("world/optimized", g_opt, (OPTIMIZED_COLOR, STRING_COLOR, ORIGIN_COLOR), 2.0)]
+    # ---- time timeline: geometry
+    layers = [(prefix + "world/optimized", g_opt, (OPTIMIZED_COLOR, STRING_COLOR, ORIGIN_COLOR), 2.0)]
+    if has_desired:
+        layers.insert(0, (prefix + "world/desired", g_des, (DESIRED_COLOR, DESIRED_STRING_COLOR,
+                                                   DESIRED_STRING_COLOR), 1.0))
+    for layer, geo, colors, order in layers:
+        for k in _log_geometry(rec, rr, layer, geo, t, *colors, order):
+            entities[f"{layer}/{k}"] = n
+    if both.dims == 3:
+        up = np.asarray(model.gravity, float)
+        vc = rr.ViewCoordinates.RIGHT_HAND_Z_UP if abs(up[2]) >= abs(up[1]) else \
+            rr.ViewCoordinates.RIGHT_HAND_Y_UP
+        rec.log(prefix + "world", vc, static=True)
+
+    # ---- time timeline: joint angles and inputs
+    tcol = rr.TimeColumn(TIME, duration=_durations(t))
+    for i in joint_angle_indices(model):
+        name = model.config_names[i]
         if has_desired:
-            layers.insert(0, ("world/desired", g_des, (DESIRED_COLOR, DESIRED_STRING_COLOR,
-                                                       DESIRED_STRING_COLOR), 1.0))
-        for prefix, geo, colors, order in layers:
-            for k in _log_geometry(rec, rr, prefix, geo, t, *colors, order):
-                entities[f"{prefix}/{k}"] = n
-        if both.dims == 3:
-            up = np.asarray(model.gravity, float)
-            vc = rr.ViewCoordinates.RIGHT_HAND_Z_UP if abs(up[2]) >= abs(up[1]) else \
-                rr.ViewCoordinates.RIGHT_HAND_Y_UP
-            rec.log("world", vc, static=True)
+            _series(rec, rr, prefix + f"joints/{name}/desired", tcol, qd[:, i], f"{name} desired", DESIRED_COLOR, 2.0)
+            entities[prefix + f"joints/{name}/desired"] = n
+        _series(rec, rr, prefix + f"joints/{name}/optimized", tcol, q[:, i], f"{name} optimized", OPTIMIZED_COLOR)
+        entities[prefix + f"joints/{name}/optimized"] = n
+    for i in model.kinematic_indices:
+        name = model.config_names[int(i)]
+        _series(rec, rr, prefix + f"inputs/{name}", tcol, q[:, int(i)], name, STRING_COLOR)
+        entities[prefix + f"inputs/{name}"] = n
+    u = np.asarray(arrays.get("u", np.zeros((n - 1, 0))), float).reshape(max(n - 1, 0), -1)
+    if model.nu and u.shape[1] == model.nu:
+        tu = rr.TimeColumn(TIME, duration=_durations(t[:-1]))
+        for j, name in enumerate(model.input_names):
+            _series(rec, rr, prefix + f"inputs/{name}", tu, u[:, j], name, (255, 140, 200))
+            entities[prefix + f"inputs/{name}"] = n - 1
+    return {"entities": entities, "dims": both.dims, "iterations": len(hist["cost"]), "samples": n}
 
-        # ---- time timeline: joint angles and inputs
-        tcol = rr.TimeColumn(TIME, duration=_durations(t))
-        for i in joint_angle_indices(model):
-            name = model.config_names[i]
-            if has_desired:
-                _series(rec, rr, f"joints/{name}/desired", tcol, qd[:, i], f"{name} desired", DESIRED_COLOR, 2.0)
-                entities[f"joints/{name}/desired"] = n
-            _series(rec, rr, f"joints/{name}/optimized", tcol, q[:, i], f"{name} optimized", OPTIMIZED_COLOR)
-            entities[f"joints/{name}/optimized"] = n
-        for i in model.kinematic_indices:
-            name = model.config_names[int(i)]
-            _series(rec, rr, f"inputs/{name}", tcol, q[:, int(i)], name, STRING_COLOR)
-            entities[f"inputs/{name}"] = n
-        u = np.asarray(arrays.get("u", np.zeros((n - 1, 0))), float).reshape(max(n - 1, 0), -1)
-        if model.nu and u.shape[1] == model.nu:
-            tu = rr.TimeColumn(TIME, duration=_durations(t[:-1]))
-            for j, name in enumerate(model.input_names):
-                _series(rec, rr, f"inputs/{name}", tu, u[:, j], name, (255, 140, 200))
-                entities[f"inputs/{name}"] = n - 1
-        rec.flush()
-    except BaseException:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
-        raise
-    rec.disconnect()
-    os.replace(tmp, path)
-    return {"path": path, "entities": entities, "dims": both.dims, "iterations": len(hist["cost"]),
-            "samples": n}
