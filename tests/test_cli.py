@@ -45,3 +45,14 @@ def test_bad_model_file_exits_2(tmp_path, capsys):
     assert main(["inspect", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "bad.toml" in err and "nowhere" in err
+
+
+def test_optimize_continuous_short_clip(tmp_path):
+    out = tmp_path / "optc"
+    assert main(["optimize", "--method", "continuous", "--duration", "0.5", "--max-iter", "3",
+                 "--out", str(out), "-q", "--no-figures"]) == 0
+    r = np.load(out / "result.npz")
+    meta = json.loads((out / "result.json").read_text())
+    assert meta["method"] == "continuous" and meta["final_cost"] < meta["initial_cost"]
+    assert r["q"].shape == (51, 4) and r["x_c"].shape == (51, 8) and r["u_c"].shape == (51, 2)
+    assert (out / "recording.rrd").stat().st_size > 1000

@@ -89,10 +89,8 @@ def cmd_optimize(args):
     from .log.figures import figure_writers
     from .log.rerun_log import IterationLog, write_recording
     from .log.results import write_run
-    from .pipeline import run_tracking
+    from .pipeline import run_tracking, run_tracking_continuous
 
-    if args.method != "discrete":
-        raise SystemExit("vitraj optimize: --method continuous is not available yet (discrete only)")
     model_path = Path(args.model or _default("marionette_arm.toml"))
     anim_path = Path(args.animation or _default("waving_arm.anim.toml"))
     map_path = Path(args.mapping or _default("waving_arm.map.toml"))
@@ -116,23 +114,38 @@ def cmd_optimize(args):
     log = IterationLog()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run = run_tracking(m, desired, args.dt, max_iter=args.max_iter, observers=[progress, log])
+        if args.method == "discrete":
+            run = run_tracking(m, desired, args.dt, max_iter=args.max_iter, observers=[progress, log])
+        else:
+            run = run_tracking_continuous(m, desired, max_iter=args.max_iter, observers=[progress, log])
     res = run.result
-    sysd = run.system
-    X, U = res.trajectory.X, res.trajectory.U
-    q, p, v = sysd.split_state(X)
-    u, rho = sysd.split_input(U)
     hist = {f"history_{k}": val for k, val in res.history_arrays().items()}
-    arrays = {"t": desired.t, "dt": args.dt, "q": q, "p": p, "v": v, "u": u, "rho": rho, "X": X, "U": U,
-              "K": res.gains, "lam": res.trajectory.lam, "Xd": run.cost.Xd, "Ud": run.cost.Ud, "qd": desired.q,
-              "config_names": np.array(m.config_names), "kinematic_names": np.array(m.kinematic_names),
-              "state_names": np.array(sysd.state_names()), "input_names": np.array(sysd.input_names()), **hist}
+    common = {"t": desired.t, "dt": args.dt, "qd": desired.q, "config_names": np.array(m.config_names),
+              "kinematic_names": np.array(m.kinematic_names), **hist}
+    if args.method == "discrete":
+        sysd = run.system
+        X, U = res.trajectory.X, res.trajectory.U
+        q, p, v = sysd.split_state(X)
+        u, rho = sysd.split_input(U)
+        arrays = {"q": q, "p": p, "v": v, "u": u, "rho": rho, "X": X, "U": U, "K": res.gains,
+                  "lam": res.trajectory.lam, "Xd": run.cost.Xd, "Ud": run.cost.Ud,
+                  "state_names": np.array(sysd.state_names()), "input_names": np.array(sysd.input_names()),
+                  **common}
+    else:
+        # continuous trajectory sampled on the grid; its own layout x = (q, dq),
+        # u_c = (u, ddq^K) is kept under *_c keys (the discrete keys X, U, K follow the
+        # discrete layout that playback's closed loop expects)
+        x, uc = res.trajectory.sample(desired.t)
+        q = x[:, :m.nq]
+        arrays = {"q": q, "dq": x[:, m.nq:], "u": uc[:-1, :m.nu], "rho": q[1:, m.kinematic_indices],
+                  "x_c": x, "u_c": uc, "K_c": res.gains.K, **common}
     meta = {"command": "optimize", "model": str(model_path),
             "model_hash": hashlib.sha256(model_path.read_bytes()).hexdigest(),
             "animation": str(anim_path), "mapping": str(map_path), "dt": args.dt, "method": args.method,
             "weights": run.weights, "schedule": [h.method for h in res.history],
             "iterations": res.iterations, "converged": res.converged, "message": res.message,
-            "final_cost": res.cost, "initial_cost": float(run.cost.value(run.eta0.X, run.eta0.U)),
+            "final_cost": res.cost, "initial_cost": float(run.cost.value(run.eta0.X, run.eta0.U) if args.method == "discrete"
+                                   else run.system.cost(run.eta0)),
             "optimizer_time_s": res.total_time, "backend": m.kernels().backend, "version": __version__}
     extra = {} if args.no_figures else figure_writers(arrays, m, meta)
     extra["recording.rrd"] = lambda p: write_recording(p, arrays, m, history=log, meta=meta)

@@ -106,3 +106,34 @@ def run_tracking(model, desired, dt, schedule=(("steepest", 4), ("newton", None)
     problem = DiscreteProblem(system, cost)
     result = problem.solve(eta0, schedule=list(schedule), max_iter=max_iter, observers=observers, **options)
     return TrackingRun(model, system, desired, cost, eta0, result, weights)
+
+
+def run_tracking_continuous(model, desired, schedule=(("quasi-newton", 2), ("newton", None)), max_iter=40,
+                            velocity_weight=1e-3, kinematic_velocity_weight=0.01, acceleration_weight=1e-5,
+                            terminal=0.01, rtol=1e-7, baumgarte=(5.0, 5.0), observers=(), **options):
+    """The seed paper's own (continuous-time) method on the same desired trajectory.
+
+    State ``x = (q, dq)``, input ``u_c = (u, ddq^K)`` (:mod:`vitraj.dynamics.continuous`).
+    Weights per second of the integral (½ convention): configurations ``desired.weights``;
+    dynamic velocities ``velocity_weight``; kinematic velocities
+    ``kinematic_velocity_weight``; inputs (string accelerations) ``acceleration_weight``;
+    terminal ``terminal`` (s) x the state weight. Returns a :class:`TrackingRun` whose
+    ``system`` is the :class:`~vitraj.optimize.continuous.ContinuousProblem`.
+    """
+    from .dynamics.continuous import ContinuousDynamics
+    from .optimize.continuous import ContinuousProblem, ContinuousTrackingCost
+    from .optimize.continuous import desired_states as c_desired
+
+    dyn = ContinuousDynamics(model, baumgarte=baumgarte)
+    xd, xd_dot, ud = c_desired(dyn, desired.t, desired.q, desired.dq, getattr(desired, "ddq", None))
+    wq = np.asarray(desired.weights, float)
+    wv = np.full(model.nq, velocity_weight)
+    wv[dyn.K] = kinematic_velocity_weight
+    Q = np.diag(np.concatenate([wq, wv]))
+    R = np.diag(np.full(dyn.nuc, acceleration_weight))
+    cost = ContinuousTrackingCost(desired.t, xd, ud, Q, R, P1=terminal * Q, xd_dot=xd_dot)
+    problem = ContinuousProblem(dyn, cost, rtol=rtol, atol=rtol * 1e-2)
+    eta0 = problem.initial_trajectory(consistent_pose(model, desired.q[0]))
+    result = problem.solve(eta0, schedule=list(schedule), max_iter=max_iter, observers=observers, **options)
+    weights = {"Q": np.diag(Q).tolist(), "R": np.diag(R).tolist(), "terminal_s": terminal}
+    return TrackingRun(model, problem, desired, cost, eta0, result, weights)
