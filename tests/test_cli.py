@@ -1,11 +1,8 @@
 """The vitraj command end to end, on short runs."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
-import pytest
 
 from vitraj.cli import main
 

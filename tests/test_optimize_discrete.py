@@ -1,6 +1,5 @@
 """Discrete projection-operator optimization against independent references."""
 
-import warnings
 
 import numpy as np
 import pytest
@@ -10,7 +9,7 @@ from vitraj.dynamics.discrete import DiscreteSystem
 from vitraj.dynamics.vi import MidpointVI, project_configuration
 from vitraj.model.model import ModelBuilder
 from vitraj.optimize.cost import TrackingCost, kinematic_acceleration_weights
-from vitraj.optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
+from vitraj.optimize.discrete import DiscreteProblem, initial_trajectory
 from vitraj.optimize.pronto import OptimizationWarning, Schedule
 
 

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vitraj.playback import protocol as P
 from vitraj.playback.player import play
 from vitraj.playback.preflight import PHASE_PLAY
 from vitraj.playback.recording import read_recording

@@ -5,7 +5,6 @@ import pytest
 from scipy.special import ellipk
 
 from tests import builders
-from vitraj.dynamics.discrete import DiscreteSystem
 from vitraj.dynamics.vi import ConvergenceError, MidpointVI, project_configuration
 from vitraj.model.model import ModelBuilder
 
@@ -31,7 +30,6 @@ def free_body():
 def test_harmonic_oscillator_discrete_frequency(dt):
     omega = 3.0
     vi = MidpointVI(oscillator(omega), dt)
-    sysd = DiscreteSystem(vi)
     # the one-step map is linear: build it column by column from simulations
     cols = []
     for q0, p0 in [(1.0, 0.0), (0.0, 1.0)]:

@@ -271,7 +271,7 @@ class ContinuousDynamics:
         m = np.zeros((n, nq))
         m[:, D] = mu[:, :nd]
         nu_ = mu[:, nd:]
-        ddq, lam, Ah, D2h = t["ddq"], t["lam"], t["Ah"], t["D2h"]
+        ddq, lam, D2h = t["ddq"], t["lam"], t["D2h"]
         l3 = t["l3"]
         l4 = self.kernels.lag4(q, dq)
         al, be = self.alpha, self.beta

@@ -236,7 +236,7 @@ class DiscreteSystem:
 
     def _second_chunk(self, lin, Z, sl):
         nq, nd, nk, nu, nc = self.nq, self.nd, self.nk, self.nu, self.nc
-        D, K, dt = self.D, self.K, self.dt
+        D, dt = self.D, self.dt
         X, lam = lin.traj.X, lin.traj.lam[sl]
         q1 = X[:-1, :nq][sl]
         q2 = X[1:, :nq][sl]

@@ -25,7 +25,7 @@ Conventions (once, for the whole package)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -34,7 +34,7 @@ accumulations into flat output buffers, printed to C or numpy by
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import sympy as sp
@@ -381,7 +381,6 @@ def _body_vectors(model, kin):
 
 def _emit_lagrangian(model, prog, kin, q, dq, blocks):
     """Accumulate the requested derivative blocks of L = T - V into ``prog``."""
-    nq = model.nq
     g = [num(x) for x in model.gravity]
     L = prog.let
     for weight, x, is_com, mass in _body_vectors(model, kin):
