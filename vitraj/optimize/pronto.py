@@ -65,8 +65,9 @@ class OptimizationResult:
     Attributes
     ----------
     trajectory : the final admissible trajectory (time-base specific; discrete: X, U, lam)
-    gains : feedback gains of the final projection (discrete: ``K`` (N, nU, nx), with
-        ``U = mu + K (alpha - X)``)
+    gains : feedback gains of the projection designed about the final trajectory (so that
+        it is a fixed point of that projection; the gains to use for closed-loop playback).
+        Discrete: ``K`` (N, nU, nx), with ``U = mu + K (alpha - X)``.
     cost : final cost
     history : list of IterationRecord
     converged : bool
