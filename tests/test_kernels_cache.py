@@ -80,3 +80,21 @@ def test_backend_choice_is_visible(tmp_path, monkeypatch):
     assert get_kernels(builders.pendulum(), "c").backend == "c"
     with pytest.raises(ValueError, match="backend"):
         get_kernels(builders.pendulum(), "fortran")
+
+
+def test_runtime_sources_are_packaged():
+    """The hand-written C runtimes must be package data, or an installed vitraj cannot
+    compile its kernels (tests import the source tree and would not notice)."""
+    import fnmatch
+    import sys
+    from pathlib import Path
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:
+        import tomli as tomllib
+    root = Path(__file__).resolve().parents[1]
+    patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["vitraj"]
+    for src in (root / "vitraj").rglob("*.c"):
+        rel = src.relative_to(root / "vitraj").as_posix()
+        assert any(fnmatch.fnmatch(rel, p) for p in patterns), rel
