@@ -19,21 +19,14 @@ from .model.elements import DistanceConstraint
 from .optimize.cost import TrackingCost, kinematic_acceleration_weights
 from .optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
 
-MODELS_DIR_CANDIDATES = ("models",)
-
-
 def models_dir() -> Path:
-    """The shipped ``models/`` folder: ``$VITRAJ_MODELS``, ``./models``, the source
-    checkout's, or the installed copy under ``<prefix>/share/vitraj/models``."""
-    import os
-    import sys
+    """The shipped ``models/`` folder (see :func:`vitraj.model.files.models_dir`)."""
+    from .model.files import models_dir as _models_dir
 
-    cands = [os.environ.get("VITRAJ_MODELS"), "models", Path(__file__).resolve().parents[1] / "models",
-             Path(sys.prefix) / "share" / "vitraj" / "models"]
-    for c in cands:
-        if c and (Path(c) / "marionette_arm.toml").is_file():
-            return Path(c)
-    raise FileNotFoundError("cannot find the shipped models/ folder; set $VITRAJ_MODELS")
+    found = _models_dir()
+    if not (found / "marionette_arm.toml").is_file():
+        raise FileNotFoundError("cannot find the shipped models/ folder; set $VITRAJ_MODELS")
+    return found
 
 
 def consistent_pose(model, q):

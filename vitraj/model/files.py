@@ -149,7 +149,21 @@ __all__ = ["load_model", "save_model", "model_to_toml", "model_path", "bundled_m
            "DEFAULT_MODEL"]
 
 #: The repository's ``models/`` directory (bundled model files).
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+def models_dir() -> Path:
+    """The shipped ``models/`` folder: ``$VITRAJ_MODELS``, ``./models``, the source
+    checkout's, or the installed copy under ``<prefix>/share/vitraj/models``."""
+    import os
+    import sys
+
+    cands = [os.environ.get("VITRAJ_MODELS"), "models", Path(__file__).resolve().parents[2] / "models",
+             Path(sys.prefix) / "share" / "vitraj" / "models"]
+    for c in cands:
+        if c and (Path(c) / "marionette_arm.toml").is_file():
+            return Path(c).resolve()
+    return Path(__file__).resolve().parents[2] / "models"
+
+
+MODELS_DIR = models_dir()
 #: Name of the default bundled model (the seed paper's 2-D marionette arm).
 DEFAULT_MODEL = "marionette_arm"
 
