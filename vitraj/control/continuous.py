@@ -229,6 +229,16 @@ def _integrate_backward(rhs, y_T, t0, tf, rtol, atol, method, ivp_options):
     return ode
 
 
+def _lq_functions(A_of_t, B_of_t, Q_of_t, R_of_t, S_of_t, t0, tf):
+    """Validated callables ``A, B, Q, R, S`` of an LQ problem on ``[t0, tf]`` and its
+    sizes ``(nx, nu)``."""
+    if not tf > t0:
+        raise ValueError("need t0 < tf")
+    nx, nu = _shapes(_as_fn(A_of_t, "A"), _as_fn(B_of_t, "B"), tf)
+    return (_as_fn(A_of_t, "A", (nx, nx)), _as_fn(B_of_t, "B", (nx, nu)), _as_fn(Q_of_t, "Q", (nx, nx)),
+            _as_fn(R_of_t, "R", (nu, nu)), _as_fn(S_of_t, "S", (nx, nu)), nx, nu)
+
+
 def tv_clqr(A_of_t, B_of_t, Q_of_t, R_of_t, P_T, t0, tf, S_of_t=None,
             rtol=1e-8, atol=1e-10, method="DOP853", **ivp_options):
     """Finite-horizon time-varying continuous LQR (Riccati ODE).
@@ -277,16 +287,7 @@ def tv_clqr(A_of_t, B_of_t, Q_of_t, R_of_t, P_T, t0, tf, S_of_t=None,
     NotPositiveDefiniteError
         If ``R(t)`` is not positive definite at some evaluated time (``.t``).
     """
-    if not tf > t0:
-        raise ValueError("need t0 < tf")
-    A_fn = _as_fn(A_of_t, "A")
-    B_fn = _as_fn(B_of_t, "B")
-    nx, nu = _shapes(A_fn, B_fn, tf)
-    A_fn = _as_fn(A_of_t, "A", (nx, nx))
-    B_fn = _as_fn(B_of_t, "B", (nx, nu))
-    Q_fn = _as_fn(Q_of_t, "Q", (nx, nx))
-    R_fn = _as_fn(R_of_t, "R", (nu, nu))
-    S_fn = _as_fn(S_of_t, "S", (nx, nu))
+    A_fn, B_fn, Q_fn, R_fn, S_fn, nx, nu = _lq_functions(A_of_t, B_of_t, Q_of_t, R_of_t, S_of_t, t0, tf)
     P_T = np.asarray(P_T, dtype=float)
     if P_T.shape != (nx, nx):
         raise ValueError(f"P_T must have shape {(nx, nx)}, got {P_T.shape}")
@@ -444,16 +445,7 @@ def solve_clq(A_of_t, B_of_t, Q_of_t, R_of_t, a_of_t, b_of_t, P_T, r_T, t0, tf,
     NotPositiveDefiniteError
         If ``R(t)`` is not positive definite at some evaluated time (``.t``).
     """
-    if not tf > t0:
-        raise ValueError("need t0 < tf")
-    A_fn = _as_fn(A_of_t, "A")
-    B_fn = _as_fn(B_of_t, "B")
-    nx, nu = _shapes(A_fn, B_fn, tf)
-    A_fn = _as_fn(A_of_t, "A", (nx, nx))
-    B_fn = _as_fn(B_of_t, "B", (nx, nu))
-    Q_fn = _as_fn(Q_of_t, "Q", (nx, nx))
-    R_fn = _as_fn(R_of_t, "R", (nu, nu))
-    S_fn = _as_fn(S_of_t, "S", (nx, nu))
+    A_fn, B_fn, Q_fn, R_fn, S_fn, nx, nu = _lq_functions(A_of_t, B_of_t, Q_of_t, R_of_t, S_of_t, t0, tf)
     a_fn = _as_fn(a_of_t, "a", (nx,))
     b_fn = _as_fn(b_of_t, "b", (nu,))
     P_T = np.asarray(P_T, dtype=float)
