@@ -11,6 +11,9 @@ final Dg.zeta, wall time and time per iteration, for
   dt = 0.1 on [0, 10]; reference angle pi with a bump pi + (7pi/8 - pi) sin(pi (t-3)/4)
   on [3, 7); Q = diag(100, 50000, 0.1, 0.1), R = 1; initial trajectory (x, theta) = (0, pi).
 * the 2-D marionette arm tracking a feasible reference over 8 s (800 steps).
+* the default waving run (``vitraj optimize``): the bundled 8 s wave mapped onto the
+  marionette arm, dt = 0.01, the pipeline's weights, initial trajectory and schedule
+  (steepest descent for 4 iterations, then Newton); issue target: converged in 0.5 s.
 
 Each case is timed from an already-generated kernel cache (generation is benchmarked in
 bench_mechanics.py); the best of ``--repeat`` runs is reported.
@@ -29,7 +32,7 @@ from vitraj.dynamics.vi import MidpointVI
 from vitraj.model.files import load_model
 from vitraj.optimize.cost import TrackingCost
 from vitraj.optimize.discrete import DiscreteProblem, initial_trajectory
-from vitraj.pipeline import consistent_pose
+from vitraj.pipeline import consistent_pose, tracking_optimizer, tracking_problem
 
 HERE = Path(__file__).resolve().parent
 MODELS = HERE.parent / "models"
@@ -77,19 +80,33 @@ def marionette_arm_feasible():
     return DiscreteProblem(sysd, cost), eta0, [("steepest", 2), ("quasi-newton", 2), ("newton", None)]
 
 
+def waving_arm_default():
+    from vitraj.animation import load_mapping, read_animation
+    from vitraj.animation.mapping import desired_trajectory
+
+    m = load_model(MODELS / "marionette_arm.toml")
+    desired = desired_trajectory(read_animation(MODELS / "waving_arm.anim.toml"),
+                                 load_mapping(MODELS / "waving_arm.map.toml"), m, 0.01)
+    sysd, cost, eta0, _ = tracking_problem(m, desired, 0.01)
+    # the pipeline's own tolerances (run_tracking passes none: the loop's defaults)
+    return tracking_optimizer(sysd, cost), eta0, [("steepest", 4), ("newton", None)], {}
+
+
 CASES = {"pendulum_swingup": pendulum_swingup, "cart_pendulum": cart_pendulum,
-         "marionette_arm_feasible_8s": marionette_arm_feasible}
-TARGETS_S = {"pendulum_swingup": 0.050, "cart_pendulum": 0.015, "marionette_arm_feasible_8s": None}
+         "marionette_arm_feasible_8s": marionette_arm_feasible, "waving_arm_default": waving_arm_default}
+TARGETS_S = {"pendulum_swingup": 0.050, "cart_pendulum": 0.015, "marionette_arm_feasible_8s": None,
+             "waving_arm_default": 0.5}
 
 
 def run(name, repeat):
-    prob, eta0, schedule = CASES[name]()
+    prob, eta0, schedule, *opts = CASES[name]()
+    options = opts[0] if opts else {"atol": 1e-8}
     best = None
     for _ in range(repeat):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             t0 = time.perf_counter()
-            res = prob.solve(eta0, schedule=schedule, max_iter=100, atol=1e-8)
+            res = prob.solve(eta0, schedule=schedule, max_iter=100, **options)
             wall = time.perf_counter() - t0
         if best is None or wall < best[1]:
             best = (res, wall)

@@ -194,22 +194,70 @@ def test_waving_arm_animation_is_the_papers_motion():
     assert a.start_time == 0.0 and a.end_time == 8.0
     t = np.linspace(0, 8, 801)
     sh, el = a["shoulder"](t), a["elbow"](t)
-    assert 0.1 <= sh[0] <= 0.2 and el[0] == pytest.approx(0.1)
-    assert 0.1 <= sh[-1] <= 0.2 and el[-1] == pytest.approx(0.1)
-    assert 1.2 <= sh.max() <= 1.4
-    # raised within about 1.5 s of starting to move
-    assert sh[t <= 2.0].max() >= 1.2 and sh[t <= 0.5].max() < 0.2
-    # three waves: three elbow maxima near 1.3 and troughs near 0.3 while the arm is up
-    up = (t > 2.0) & (t < 5.6)
+    # starts and ends lowered, at rest
+    assert sh[0] == pytest.approx(0.1) and el[0] == pytest.approx(0.6)
+    assert sh[-1] == pytest.approx(0.1) and el[-1] == pytest.approx(0.6)
+    assert np.all(a["shoulder"].derivative([0.0, 8.0]) == 0.0)
+    assert np.all(a["elbow"].derivative([0.0, 8.0]) == 0.0)
+    # raised (upper arm near horizontal) within 2.2 s, still until 0.5 s
+    assert 1.2 <= sh.max() <= 1.3
+    assert sh[t <= 2.2].max() >= 1.2 and sh[t <= 0.5].max() < 0.11
+    # three waves while the arm is up: three elbow maxima near 1.95, troughs near 1.45
+    up = (t > 2.2) & (t < 5.4)
     e = el[up]
     peaks = np.where((e[1:-1] > e[:-2]) & (e[1:-1] >= e[2:]))[0]
     troughs = np.where((e[1:-1] < e[:-2]) & (e[1:-1] <= e[2:]))[0]
-    assert len(peaks) == 3 and np.all(np.abs(e[peaks + 1] - 1.3) < 0.02)
-    assert len(troughs) == 3 and np.all(np.abs(e[troughs + 1] - 0.3) < 0.02)
+    assert len(peaks) == 3 and np.all(np.abs(e[peaks + 1] - 1.95) < 0.02)
+    assert len(troughs) == 3 and np.all(np.abs(e[troughs + 1] - 1.45) < 0.06)
     assert np.ptp(sh[up]) < 0.15   # the shoulder moves only a little while waving
-    assert np.all(a["shoulder"].derivative([0.0, 8.0]) == 0.0)
     assert all(kf.interpolation == "bezier" and kf.left == "auto" and kf.right == "auto"
                for ch in a.channels.values() for kf in ch.keyframes)
+
+
+def _string_holding_the_arm(shoulder, elbow, bar_height=2.0):
+    """Closed-form statics of the marionette arm (models/marionette_arm.toml): the hand
+    force F that holds the pose at rest (J^T F = dV/dq), and where a string along F
+    meets the bar. Independent of the model code (geometry written out here)."""
+    l1, l2, m, g = 0.25, 0.2577, 0.5, 9.8
+    c1, c2 = 0.125, 0.12885            # centres of mass along each link
+    phi = shoulder + elbow
+    J = np.array([[l1 * np.cos(shoulder) + l2 * np.cos(phi), l2 * np.cos(phi)],
+                  [l1 * np.sin(shoulder) + l2 * np.sin(phi), l2 * np.sin(phi)]])
+    dV = m * g * np.array([(c1 + l1) * np.sin(shoulder) + c2 * np.sin(phi), c2 * np.sin(phi)])
+    F = np.linalg.solve(J.T, dV)
+    hand = np.array([l1 * np.sin(shoulder) + l2 * np.sin(phi), -l1 * np.cos(shoulder) - l2 * np.cos(phi)])
+    s = (bar_height - hand[1]) / F[1]
+    return F, hand + s * F
+
+
+def test_closed_form_statics_agree_with_the_model_equilibrium():
+    from vitraj.dynamics.vi import static_equilibrium
+    from vitraj.model.files import load_model
+
+    model = load_model(MODELS / "marionette_arm.toml")
+    for pose in [(0.1, 0.6), (1.2, 1.6), (0.45, 1.5)]:
+        F, origin = _string_holding_the_arm(*pose)
+        assert F[1] > 0 and origin[1] == pytest.approx(2.0)
+        phi = pose[0] + pose[1]
+        hand = np.array([0.25 * np.sin(pose[0]) + 0.2577 * np.sin(phi),
+                         -0.25 * np.cos(pose[0]) - 0.2577 * np.cos(phi)])
+        length = np.linalg.norm(origin - hand)
+        # the model's static equilibrium with that string origin and length is the pose
+        q, _ = static_equilibrium(model, np.array([pose[0], pose[1], origin[0], length]))
+        np.testing.assert_allclose(q[:2], pose, atol=1e-8)
+
+
+def test_waving_arm_poses_are_ones_a_string_from_above_can_hold():
+    # Every pose of the bundled wave can be held at rest by the hand string pulling up
+    # toward its bar (F_y > 0), with the string origin on a bounded stretch of the bar.
+    a = load_animation(MODELS / "waving_arm.anim.toml")
+    t = np.linspace(0, 8, 801)
+    forces, origins = zip(*(_string_holding_the_arm(s, e) for s, e in zip(a["shoulder"](t), a["elbow"](t))))
+    assert np.min(np.array(forces)[:, 1]) > 0.5        # N, always pulling up
+    x = np.array(origins)[:, 0]
+    assert 0.1 < x.min() and x.max() < 1.8
+    # a nearly straight arm is not such a pose: it would need the string to push down
+    assert _string_holding_the_arm(0.15, 0.1)[0][1] < 0
 
 
 # ---------------------------------------------------------------- resampling

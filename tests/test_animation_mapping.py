@@ -105,7 +105,7 @@ def test_waving_arm_mapping_on_the_marionette_arm():
     np.testing.assert_array_equal(d.weights, [100.0, 100.0, 0.01, 0.01])
     np.testing.assert_array_equal(d.q[:, 0], a["shoulder"](d.t))
     np.testing.assert_array_equal(d.q[:, 1], a["elbow"](d.t))
-    np.testing.assert_array_equal(d.q[:, 2:], np.broadcast_to([0.5, 2.53], d.q[:, 2:].shape))  # the map file's nominals
+    np.testing.assert_array_equal(d.q[:, 2:], np.broadcast_to([1.0, 2.576], d.q[:, 2:].shape))  # the map file's nominals
     np.testing.assert_array_equal(d.dq[:, 2:], 0.0)
     np.testing.assert_array_equal(d.dq[:, 0], a["shoulder"].derivative(d.t))
 
