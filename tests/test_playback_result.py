@@ -95,3 +95,13 @@ def test_inputs_must_be_the_next_kinematic_configuration(tmp_path):
               input_names=np.array(KINEMATIC))
     with pytest.raises(ResultFileError, match=r": U: differs from q\^K_\(k\+1\) by up to 0.001 m"):
         load_result(p)
+
+
+def test_a_result_directory_means_its_result_npz(tmp_path):
+    t, q = synthetic_q(1.0, 0.01)
+    p = write(tmp_path, q=q)
+    assert p.parent == tmp_path and p.name == "result.npz"
+    np.testing.assert_array_equal(load_result(tmp_path).t, load_result(p).t)
+    with pytest.raises(ResultFileError, match=r"empty[/\\]result.npz: <file>: not found"):
+        (tmp_path / "empty").mkdir()
+        load_result(tmp_path / "empty")

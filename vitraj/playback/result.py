@@ -125,6 +125,7 @@ def load_result(path: str | Path) -> PlaybackResult:
     Parameters
     ----------
     path : str or pathlib.Path
+        The file, or the result directory ``vitraj optimize`` wrote (its ``result.npz``).
 
     Returns
     -------
@@ -137,6 +138,8 @@ def load_result(path: str | Path) -> PlaybackResult:
         times or names; the message names the file, the key and the reason.
     """
     p = Path(path)
+    if p.is_dir():
+        p = p / "result.npz"
     fname = str(p)
     try:
         z = np.load(p, allow_pickle=False)
