@@ -34,6 +34,11 @@ def test_optimize_short_clip(tmp_path):
     for name in ("fig3_cost.png", "fig4_angles.png", "fig5_strings.png", "fig6_snapshots.png", "recording.rrd"):
         assert (out / name).stat().st_size > 1000, name
     assert (out / "fig3_cost.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # string tensions: array and summary agree; the lowered arm hangs on its string
+    assert r["tension"].shape == (100, 1) and list(r["tension_names"]) == ["string"]
+    st = meta["strings"]["string"]
+    assert st["min_tension_N"] == r["tension"][1:, 0].min() and st["max_tension_N"] == r["tension"][1:, 0].max()
+    assert st["min_tension_N"] > 0 and st["pushing_s"] == 0.0
 
 
 def test_bad_model_file_exits_2(tmp_path, capsys):
@@ -52,4 +57,5 @@ def test_optimize_continuous_short_clip(tmp_path):
     meta = json.loads((out / "result.json").read_text())
     assert meta["method"] == "continuous" and meta["final_cost"] < meta["initial_cost"]
     assert r["q"].shape == (51, 4) and r["x_c"].shape == (51, 8) and r["u_c"].shape == (51, 2)
+    assert r["tension"].shape == (51, 1) and meta["strings"]["string"]["min_tension_N"] > 0
     assert (out / "recording.rrd").stat().st_size > 1000

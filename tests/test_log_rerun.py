@@ -19,7 +19,7 @@ ARM_ENTITIES = {
     "/world/desired/links", "/world/desired/strings", "/world/desired/string_origins",
     "/world/optimized/links", "/world/optimized/strings", "/world/optimized/string_origins",
     "/joints/shoulder/desired", "/joints/shoulder/optimized", "/joints/elbow/desired", "/joints/elbow/optimized",
-    "/inputs/string_x", "/inputs/string_length",
+    "/inputs/string_x", "/inputs/string_length", "/strings/string/tension",
 }
 
 
@@ -148,6 +148,9 @@ def test_time_timeline_angles_and_inputs(run):
         assert e["rows"] == n
         assert np.allclose([v[0] for v in e["Scalars:scalars"]], q[:, i], rtol=0, atol=1e-12)
     assert info["entities"]["inputs/string_length"] == n
+    e = data["/strings/string/tension"]
+    assert e["rows"] == n - 1 and e["time"] == pytest.approx(list(arrays["t"][:-1]), abs=1e-9)
+    assert np.allclose([v[0] for v in e["Scalars:scalars"]], arrays["tension"][:, 0], rtol=0, atol=1e-12)
 
 
 def test_iteration_log_observer(tmp_path):

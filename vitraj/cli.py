@@ -139,6 +139,16 @@ def cmd_optimize(args):
         q = x[:, :m.nq]
         arrays = {"q": q, "dq": x[:, m.nq:], "u": uc[:-1, :m.nu], "rho": q[1:, m.kinematic_indices],
                   "x_c": x, "u_c": uc, "K_c": res.gains.K, **common}
+    from .dynamics.strings import continuous_string_tensions, string_tensions, tension_summary
+
+    if args.method == "discrete":
+        tensions = string_tensions(m, q, res.trajectory.lam, args.dt)
+    else:
+        tensions = continuous_string_tensions(m, q, run.system.dyn.lam(x, uc))
+    if tensions:
+        arrays["tension"] = np.column_stack(list(tensions.values()))
+        arrays["tension_names"] = np.array(list(tensions))
+    meta_strings = tension_summary(tensions, args.dt, skip_first=args.method == "discrete")
     meta = {"command": "optimize", "model": str(model_path),
             "model_hash": hashlib.sha256(model_path.read_bytes()).hexdigest(),
             "animation": str(anim_path), "mapping": str(map_path), "dt": args.dt, "method": args.method,
@@ -146,13 +156,17 @@ def cmd_optimize(args):
             "iterations": res.iterations, "converged": res.converged, "message": res.message,
             "final_cost": res.cost, "initial_cost": float(run.cost.value(run.eta0.X, run.eta0.U) if args.method == "discrete"
                                    else run.system.cost(run.eta0)),
-            "optimizer_time_s": res.total_time, "backend": m.kernels().backend, "version": __version__}
+            "optimizer_time_s": res.total_time, "strings": meta_strings,
+            "backend": m.kernels().backend, "version": __version__}
     extra = {} if args.no_figures else figure_writers(arrays, m, meta)
     extra["recording.rrd"] = lambda p: write_recording(p, arrays, m, history=log, meta=meta)
     out = write_run(args.out, arrays, meta, extra_files=extra)
     _say(args, f"{'converged' if res.converged else 'NOT converged'} ({res.message}) after {res.iterations} "
                f"iterations in {res.total_time:.3f} s of optimizer time; cost "
                f"{meta['initial_cost']:.6g} -> {res.cost:.6g}; wrote {out}")
+    for name, st in meta_strings.items():
+        push = f"; it pushes for {st['pushing_s']:.2f} s (a real string would go slack)" if st["pushing_s"] else ""
+        _say(args, f"string {name}: tension {st['min_tension_N']:.3g} to {st['max_tension_N']:.3g} N{push}")
     return 0
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .dynamics.discrete import DiscreteSystem
+from .dynamics.strings import world_points
 from .dynamics.vi import MidpointVI, project_configuration
 from .model.elements import DistanceConstraint
 from .optimize.cost import TrackingCost, kinematic_acceleration_weights
@@ -34,18 +35,10 @@ def consistent_pose(model, q):
     kinematic gets the length it has in this pose; then the dynamic configurations are
     projected onto the remaining constraints."""
     q = np.array(q, dtype=float)
-    G = model.kernels().frames(q)["G"]
-    idx = {f.name: i for i, f in enumerate(model.frames)}
-
-    def world(point):
-        if point.frame == "world":
-            return np.asarray(point.xyz)
-        g = G[idx[point.frame]]
-        return g[:, 3] + g[:, :3] @ np.asarray(point.xyz)
-
     for c in model.constraints:
         if isinstance(c, DistanceConstraint) and c.length_config is not None:
-            q[model.config_index(c.length_config)] = np.linalg.norm(world(c.a) - world(c.b))
+            a, b = world_points(model, q, [c.a, c.b])
+            q[model.config_index(c.length_config)] = np.linalg.norm(a - b)
     return project_configuration(model, q)
 
 
@@ -61,7 +54,7 @@ class TrackingRun:
 
 
 def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocity_weight=0.01,
-                     input_weight=1e-3, kinematic_acceleration_weight=1e-4, tol=1e-11):
+                     input_weight=1e-3, kinematic_acceleration_weight=1e-3, tol=1e-11):
     """Discrete system, tracking cost and initial trajectory for a desired trajectory.
 
     Weights (½ convention, :mod:`vitraj.optimize.cost`): each configuration its
@@ -71,7 +64,12 @@ def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocit
     smooth); inputs ``input_weight`` (force inputs toward 0, ``rho`` toward the
     nominal string values); kinematic accelerations ``kinematic_acceleration_weight``
     (:func:`~vitraj.optimize.cost.kinematic_acceleration_weights`: smooth string motion,
-    as the continuous formulation's input weight gives)."""
+    as the continuous formulation's input weight gives).
+
+    The default 1e-3 was chosen on the bundled waving run, where weights 1e-5 / 1e-4 /
+    1e-3 / 1e-2 take >100 / 26 / 12 / 17 iterations to rms angle errors of 0.011 /
+    0.012 / 0.016 / 0.030 rad. Below 1e-3 the optimum whips the string (accelerations
+    of 35-290 m/s^2) and makes it push (negative tension) for about 0.1 s at a time."""
     vi = MidpointVI(model, dt, tol=tol)
     system = DiscreteSystem(vi)
     qd = desired.q
@@ -92,17 +90,10 @@ def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocit
     return system, cost, eta0, weights
 
 
-#: state-weight factor of the projection's LQR over the cost's (:func:`tracking_optimizer`)
-PROJECTION_STATE_SCALE = 10.0
-
-
 def tracking_optimizer(system, cost):
-    """The :class:`DiscreteProblem` of :func:`run_tracking`. Its projection feedback
-    weighs the state ``PROJECTION_STATE_SCALE`` times more than the cost does: the
-    stiffer loop keeps projected line-search trials closer to their targets (default
-    waving run: 38 -> 28 iterations to the same optimum)."""
-    return DiscreteProblem(system, cost, Q_proj=PROJECTION_STATE_SCALE * cost.Q, R_proj=cost.R,
-                           P_proj=PROJECTION_STATE_SCALE * cost.P1, S_proj=cost.S)
+    """The :class:`DiscreteProblem` of :func:`run_tracking` (projection weights: the
+    cost's own)."""
+    return DiscreteProblem(system, cost)
 
 
 def run_tracking(model, desired, dt, schedule=(("steepest", 4), ("newton", None)), max_iter=100,
@@ -115,7 +106,7 @@ def run_tracking(model, desired, dt, schedule=(("steepest", 4), ("newton", None)
 
 
 def run_tracking_continuous(model, desired, schedule=(("quasi-newton", 2), ("newton", None)), max_iter=40,
-                            velocity_weight=1e-3, kinematic_velocity_weight=0.01, acceleration_weight=1e-4,
+                            velocity_weight=1e-3, kinematic_velocity_weight=0.01, acceleration_weight=1e-3,
                             terminal=0.01, rtol=1e-7, baumgarte=(5.0, 5.0), observers=(), **options):
     """The seed paper's own (continuous-time) method on the same desired trajectory.
 

@@ -68,7 +68,10 @@ class Trajectory:
     u : ndarray (N, nu)
         Force inputs.
     lam : ndarray (N, nc)
-        Constraint multipliers of each step (force ``+Dh^T lam``, dt-scaled impulse).
+        Constraint multipliers of each step: step ``k`` applies the impulse
+        ``-Dh(q_k)^T lam_k`` (trep's sign; ``lam_k ~ -dt lam(t)`` of the continuous and
+        static forms, whose force is ``+Dh^T lam``). For a string, ``lam_k > 0`` is
+        tension (:mod:`vitraj.dynamics.strings`).
     """
 
     t: np.ndarray

@@ -14,7 +14,9 @@ A recording holds two timelines:
     ``joints/<angle>/{desired,optimized}`` (joint angles, rad),
     ``inputs/<kinematic configuration>`` (the string inputs: string lengths and
     string-origin positions, m, at every time sample) and ``inputs/<force input>``
-    (force inputs, at the N step times ``t[:-1]``) when the model has any.
+    (force inputs, at the N step times ``t[:-1]``) when the model has any, and
+    ``strings/<constraint>/tension`` (N, :mod:`vitraj.dynamics.strings`) when the run
+    has ``tension``.
 
 Everything is logged with columnar sends (:func:`rerun.send_columns`), one send per
 entity; styling is static. Rerun's 2-D views draw y downwards (rerun-io/rerun#1387),
@@ -349,5 +351,11 @@ def _log_run(rec, rr, prefix, arrays, meta, model, history, final_cost, dims, fl
         for j, name in enumerate(model.input_names):
             _series(rec, rr, prefix + f"inputs/{name}", tu, u[:, j], name, (255, 140, 200))
             entities[prefix + f"inputs/{name}"] = n - 1
+    if "tension" in arrays:
+        T = np.asarray(arrays["tension"], float)
+        tt = rr.TimeColumn(TIME, duration=_durations(t[:len(T)]))
+        for j, name in enumerate(np.asarray(arrays["tension_names"]).tolist()):
+            _series(rec, rr, prefix + f"strings/{name}/tension", tt, T[:, j], f"{name} tension", STRING_COLOR)
+            entities[prefix + f"strings/{name}/tension"] = len(T)
     return {"entities": entities, "dims": both.dims, "iterations": len(hist["cost"]), "samples": n}
 

@@ -7,8 +7,11 @@ result that looks complete. An existing output directory is replaced only then.
 ``result.npz`` keys: ``t``, ``dt``, ``q`` (N+1, nq), ``p`` (N+1, nd), ``v`` (N+1, nk),
 ``u`` (N, nu), ``rho`` (N, nk), ``X``, ``U``, ``K`` (final projection gains, with
 ``U = mu + K (alpha - X)``), ``lam``, ``Xd``, ``Ud``, ``qd`` (desired configurations),
-``config_names``, ``kinematic_names``, ``state_names``, ``input_names`` and the
-per-iteration history as ``history_<field>``.
+``config_names``, ``kinematic_names``, ``state_names``, ``input_names``, the string
+tensions ``tension`` (N, n_strings) [N] with ``tension_names``
+(:mod:`vitraj.dynamics.strings`) and the per-iteration history as ``history_<field>``.
+``result.json`` holds the run's settings and outcome, including ``strings``: per string
+its smallest and largest tension and how long it pushes.
 """
 
 from __future__ import annotations

@@ -1,0 +1,89 @@
+"""String tension from the VI's multipliers against closed-form statics and dynamics."""
+
+import numpy as np
+import pytest
+
+from vitraj.dynamics.strings import string_tensions, world_points
+from vitraj.dynamics.vi import MidpointVI, static_equilibrium
+from vitraj.model.files import load_model
+from vitraj.model.model import ModelBuilder
+from vitraj.pipeline import models_dir
+
+
+def string_pendulum(mass=0.7, length=1.3, g=9.8):
+    """A point mass free in the plane, on a string of fixed length to the origin."""
+    b = ModelBuilder("string_pendulum", gravity=(0, -g, 0))
+    b.add_frame("x", "world", "tx", config="x")
+    b.add_frame("y", "x", "ty", config="y")
+    b.add_body("bob", "y", mass=mass)
+    b.add_distance_constraint("string", ("y", (0, 0, 0)), ("world", (0, 0, 0)), length=length)
+    return b.build()
+
+
+def test_a_hanging_mass_pulls_its_string_with_its_weight():
+    m = string_pendulum()
+    tr = MidpointVI(m, 0.01, tol=1e-13).simulate(np.array([0.0, -1.3]), 50)
+    T = string_tensions(m, tr.q, tr.lam, 0.01)["string"]
+    # step 0 only reproduces the initial velocity (MidpointVI.initial_momentum): no tension
+    assert T[0] == 0.0
+    np.testing.assert_allclose(T[1:], 0.7 * 9.8, rtol=1e-10)
+
+
+def test_swinging_string_tension_is_m_g_cos_plus_m_v2_over_l():
+    mass, length, g, dt = 0.7, 1.3, 9.8, 1e-3
+    m = string_pendulum(mass, length, g)
+    th0 = 1.0
+    tr = MidpointVI(m, dt, tol=1e-13).simulate(np.array([length * np.sin(th0), -length * np.cos(th0)]), 3000)
+    T = string_tensions(m, tr.q, tr.lam, dt)["string"]
+    q = tr.q
+    theta = np.arctan2(q[:, 0], -q[:, 1])
+    v2 = np.sum(((q[2:] - q[:-2]) / (2 * dt)) ** 2, axis=1)          # speed at steps 1..N-1
+    closed = mass * g * np.cos(theta[1:-1]) + mass * v2 / length
+    assert closed.max() > 1.5 * closed.min()                           # the tension really varies
+    np.testing.assert_allclose(T[1:], closed, rtol=2e-5)
+    # at the bottom, from rest at th0: m g (3 - 2 cos th0)
+    k = np.argmin(np.abs(theta[1:-1]))
+    assert T[1 + k] == pytest.approx(mass * g * (3 - 2 * np.cos(th0)), rel=1e-4)
+
+
+def test_held_marionette_arm_string_tension_matches_the_static_multiplier():
+    model = load_model(models_dir() / "marionette_arm.toml")
+    q, lam_static = static_equilibrium(model, np.array([0.1, 0.6, 0.955, 2.562]))
+    tr = MidpointVI(model, 0.01, tol=1e-13).simulate(q, 20, rho=np.tile(q[2:], (20, 1)))
+    T = string_tensions(model, tr.q, tr.lam, 0.01)["string"][1:]
+    # static convention dL/dq + Dh^T lam = 0 (vitraj.dynamics.vi.static_equilibrium)
+    hand, origin = world_points(model, q, [model.constraints[0].a, model.constraints[0].b])
+    expected = -2.0 * np.linalg.norm(hand - origin) * lam_static[0]
+    assert expected > 0                                                # it holds the arm up
+    np.testing.assert_allclose(T, expected, rtol=1e-8)
+
+
+def test_string_tensions_checks_shapes():
+    m = string_pendulum()
+    with pytest.raises(ValueError, match="lam must have 1 columns"):
+        string_tensions(m, np.zeros((3, 2)), np.zeros((2, 2)), 0.01)
+    with pytest.raises(ValueError, match="q must have shape"):
+        string_tensions(m, np.zeros((1, 2)), np.zeros((2, 1)), 0.01)
+
+
+def test_continuous_string_tension_is_exactly_m_g_cos_plus_m_v2_over_l():
+    from vitraj.dynamics.continuous import ContinuousDynamics
+    from vitraj.dynamics.strings import continuous_string_tensions
+
+    mass, length, g = 0.7, 1.3, 9.8
+    m = string_pendulum(mass, length, g)
+    dyn = ContinuousDynamics(m)
+    theta = np.array([0.0, 0.4, -1.1, 2.0])
+    speed = np.array([0.0, 1.5, -0.7, 3.0])
+    q = np.column_stack([length * np.sin(theta), -length * np.cos(theta)])
+    dq = np.column_stack([speed * np.cos(theta), speed * np.sin(theta)])
+    lam = np.array([dyn.lam(np.concatenate([qi, dqi]), np.zeros(dyn.nuc)) for qi, dqi in zip(q, dq)])
+    T = continuous_string_tensions(m, q, lam)["string"]
+    np.testing.assert_allclose(T, mass * g * np.cos(theta) + mass * speed ** 2 / length, rtol=1e-12)
+
+
+def test_tension_summary_leaves_out_step_0_and_times_the_pushing():
+    from vitraj.dynamics.strings import tension_summary
+
+    s = tension_summary({"a": np.array([-5.0, 2.0, -1.0, -0.5, 3.0])}, 0.01)
+    assert s == {"a": {"min_tension_N": -1.0, "max_tension_N": 3.0, "pushing_s": 0.02}}

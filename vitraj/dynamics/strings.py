@@ -1,0 +1,109 @@
+"""Forces in a model's strings (distance constraints) along a discrete trajectory.
+
+Convention. A distance constraint is ``h = |p_a - p_b|^2 - L^2 = 0``. In the midpoint VI
+(:mod:`vitraj.dynamics.vi`, the same sign as trep) step ``k`` applies the constraint
+impulse ``-Dh(q_k)^T lam_k``, so the force on point ``a`` over the step is
+``-2 (p_a - p_b) lam_k / dt``: with ``lam_k > 0`` it pulls ``a`` toward ``b``. The string's
+tension is therefore
+
+    T_k = 2 |p_a(q_k) - p_b(q_k)| lam_k / dt      [N]
+
+positive when the string pulls. In the continuous and static forms (force
+``+Dh^T lam``) it is ``T = -2 |p_a - p_b| lam``. A real string can only pull: ``T_k < 0`` marks steps
+where the bilateral model makes the string push (a real one would go slack).
+
+Step 0 of a trajectory started from a velocity (:meth:`MidpointVI.initial_momentum
+<vitraj.dynamics.vi.MidpointVI.initial_momentum>`, ``p_0 = -D1 L_d(q_0, q_0 + dt dq_0)``)
+is special: ``lam_0`` is whatever makes the first step move at that velocity, not a
+physical tension (a mass hanging at rest has ``lam_0 = 0``). Judge tensions on steps
+``1..N-1``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..model.elements import DistanceConstraint
+
+__all__ = ["world_points", "string_tensions", "continuous_string_tensions", "tension_summary"]
+
+
+def world_points(model, q, points) -> np.ndarray:
+    """World positions (n, 3) of model :class:`~vitraj.model.elements.Point` s at the
+    configuration ``q`` (nq,)."""
+    G = model.kernels().frames(np.asarray(q, dtype=float))["G"]
+    index = {f.name: i for i, f in enumerate(model.frames)}
+    out = np.empty((len(points), 3))
+    for i, point in enumerate(points):
+        xyz = np.asarray(point.xyz, dtype=float)
+        if point.frame == "world":
+            out[i] = xyz
+        else:
+            g = G[index[point.frame]]
+            out[i] = g[:, 3] + g[:, :3] @ xyz
+    return out
+
+
+def string_tensions(model, q, lam, dt) -> dict:
+    """Tension of every distance constraint at every step (module docstring).
+
+    Parameters
+    ----------
+    model : Model
+    q : ndarray (N+1, nq) or (N, nq)
+        Configurations; step ``k`` uses ``q[k]``.
+    lam : ndarray (N, nc)
+        The VI's multipliers (:attr:`vitraj.dynamics.vi.Trajectory.lam`).
+    dt : float
+        Time step [s].
+
+    Returns
+    -------
+    dict
+        Constraint name -> tension (N,) [N], for the distance constraints, in model order.
+    """
+    lengths, lam, rows = _lengths_and_rows(model, q, lam)
+    return {name: 2.0 * lengths[:, i] * lam[:, row] / dt for i, (name, row) in enumerate(rows.items())}
+
+
+def continuous_string_tensions(model, q, lam) -> dict:
+    """:func:`string_tensions` for multipliers of the continuous form (force
+    ``+Dh^T lam``, :meth:`vitraj.dynamics.continuous.ContinuousDynamics.lam`) sampled
+    at the configurations ``q`` (N, nq): ``T = -2 |p_a - p_b| lam`` [N]."""
+    lengths, lam, rows = _lengths_and_rows(model, q, lam)
+    return {name: -2.0 * lengths[:, i] * lam[:, row] for i, (name, row) in enumerate(rows.items())}
+
+
+def tension_summary(tensions: dict, dt: float, skip_first: bool = True) -> dict:
+    """Per string: smallest and largest tension [N] and how long it pushes [s]
+    (``T < 0``, steps of ``dt``); step 0 is left out when ``skip_first`` (module
+    docstring)."""
+    out = {}
+    for name, T in tensions.items():
+        T = np.asarray(T)[1:] if skip_first else np.asarray(T)
+        out[name] = {"min_tension_N": float(T.min()), "max_tension_N": float(T.max()),
+                     "pushing_s": float(dt * np.count_nonzero(T < 0))}
+    return out
+
+
+def _lengths_and_rows(model, q, lam):
+    lam = np.atleast_2d(np.asarray(lam, dtype=float))
+    q = np.asarray(q, dtype=float)
+    N = lam.shape[0]
+    if q.ndim != 2 or q.shape[0] < N or q.shape[1] != model.nq:
+        raise ValueError(f"q must have shape (N or N+1, {model.nq}) with N = {N} steps; got {q.shape}")
+    if lam.shape[1] != model.nc:
+        raise ValueError(f"lam must have {model.nc} columns (the model's constraint rows); got {lam.shape[1]}")
+    strings, rows, offset = [], {}, 0
+    for c in model.constraints:
+        if isinstance(c, DistanceConstraint):
+            strings.append(c)
+            rows[c.name] = offset
+        offset += c.size
+    lengths = np.empty((N, len(strings)))
+    if strings:
+        points = [p for c in strings for p in (c.a, c.b)]
+        for k in range(N):
+            w = world_points(model, q[k], points)
+            lengths[k] = np.linalg.norm(w[0::2] - w[1::2], axis=1)
+    return lengths, lam, rows
