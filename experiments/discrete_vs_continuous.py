@@ -13,13 +13,14 @@ Problems (``--problem``):
   itself (8 s from rest; the string origin slides 0.6 m, the string shortens 0.2 m and
   lifts the arm), so the continuous optimum has zero cost.
 * ``waving``: the seed paper's 8 s waving animation (``models/waving_arm.anim.toml``
-  mapped by ``models/waving_arm.map.toml``): not feasible.
+  mapped by ``models/waving_arm.map.toml``): not exactly feasible (the
+  animation keeps to poses the string can hold, but not to the arm's dynamics).
 
 Weights (one definition, ½ convention, per second of the integral): configuration
 weights from the desired trajectory (joint angles 100; strings 0.01 + 0.1 — the
 discrete optimizer weights its inputs ``rho_k = q_{k+1}^K`` by 0.1, a string-position
 weight, which the continuous state carries instead), dynamic velocities (continuous) /
-momenta (discrete) 1e-3, kinematic velocities 1.0, kinematic accelerations 1e-4 (the
+momenta (discrete) 1e-3, kinematic velocities 1.0, kinematic accelerations 1e-3 (the
 continuous input; in discrete time
 :func:`~vitraj.optimize.cost.kinematic_acceleration_weights`), terminal weight
 0.01 s x the state weight. The discrete cost of step ``dt`` is the sum of ``dt`` x the
@@ -66,7 +67,7 @@ from vitraj.pipeline import consistent_pose  # noqa: E402
 W_DYN_VEL = 1e-3     # dynamic velocities / momenta
 W_KIN_VEL = 1.0      # kinematic velocities
 W_RHO = 0.1          # the discrete input rho (a string position)
-W_ACC = 1e-4         # kinematic accelerations
+W_ACC = 1e-3         # kinematic accelerations (as the pipeline: see tracking_problem)
 TERMINAL = 0.01      # s: terminal weight = TERMINAL x state weight
 T_FINAL = 8.0
 REPLAY = dict(rtol=1e-11, atol=1e-12, method="DOP853")
