@@ -98,3 +98,16 @@ def test_runtime_sources_are_packaged():
     for src in (root / "vitraj").rglob("*.c"):
         rel = src.relative_to(root / "vitraj").as_posix()
         assert any(fnmatch.fnmatch(rel, p) for p in patterns), rel
+
+
+def test_generation_reports_progress_and_a_cache_hit_is_silent(tmp_path, monkeypatch):
+    model = builders.string_arm()
+    heard = []
+    k = _fresh(model, "c", tmp_path, monkeypatch)
+    k.level(2, progress=heard.append)
+    assert heard[0] == "level 2: deriving the mechanics (sympy)"
+    assert any(m.startswith("level 2: derived in") and "compiling" in m for m in heard)
+    heard.clear()
+    again = get_kernels(builders.string_arm(), "c")  # a new Kernels object: loads the cache
+    again.level(2, progress=heard.append)
+    assert heard == [] and again.timings()[2]["cached"]

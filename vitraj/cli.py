@@ -96,18 +96,26 @@ def cmd_optimize(args):
     map_path = Path(args.mapping or _default("waving_arm.map.toml"))
     m = _load(model_path)
     t0 = time.perf_counter()
-    m.kernels().level(2)
+    # every kernel level the run will use (Newton: the third-order terms; continuous
+    # Newton also the fourth), generated now with progress rather than mid-iteration
+    for level in (2, 3) if args.method == "discrete" else (2, 3, 4):
+        m.kernels().level(level, progress=lambda msg: _say(args, f"  {m.name} kernels, {msg}"))
     _say(args, f"model {m.name}: kernels ready ({m.kernels().backend} backend) in {time.perf_counter() - t0:.2f} s")
     anim = read_animation(anim_path)
     mapping = load_mapping(map_path)
     desired = desired_trajectory(anim, mapping, m, args.dt, duration=args.duration)
     _say(args, f"desired trajectory: {desired.N} steps of {args.dt} s from {anim_path.name} via {map_path.name}")
 
+    started = []
+
     def progress(rec, problem, eta):
+        started.append(rec.time)
+        done = len(started)
+        left = sum(started) / done * (args.max_iter - done)  # at the iteration limit
         fb = f"  (fallback from {rec.fallbacks[0].split(':')[0]})" if rec.fallbacks else ""
         _say(args, f"  iter {rec.iteration:3d}  {rec.method:12s}  cost {rec.cost:12.6g}  "
                    f"Dg.z {rec.dgz:11.3e}  step {rec.step:.3g}  backtracks {rec.backtracks}  "
-                   f"{rec.time * 1e3:7.1f} ms{fb}")
+                   f"{rec.time * 1e3:7.1f} ms  (<= {left:.1f} s left){fb}")
 
     import warnings
 

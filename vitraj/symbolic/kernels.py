@@ -91,8 +91,10 @@ def _c_header(model, progs) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _generate(model, level: int, backend: str, dest: Path) -> dict:
+def _generate(model, level: int, backend: str, dest: Path, progress=None) -> dict:
+    say = progress or (lambda message: None)
     t0 = time.perf_counter()
+    say(f"level {level}: deriving the mechanics (sympy)")
     progs = _programs(model, level)
     t_derive = time.perf_counter() - t0
     info = {"generator": GENERATOR_VERSION, "model_hash": model.hash(), "level": level,
@@ -121,8 +123,11 @@ def _generate(model, level: int, backend: str, dest: Path) -> dict:
         for name, text in sources.items():
             (dest / name).write_text(text)
         info["timings"]["print_s"] = time.perf_counter() - t1
+        say(f"level {level}: derived in {t_derive:.1f} s, printed in {info['timings']['print_s']:.1f} s; "
+            f"compiling {len(sources)} C file{'s' if len(sources) > 1 else ''} ({sum(map(len, sources.values())) / 1e6:.1f} MB) "
+            f"on {units} worker(s)")
         t2 = time.perf_counter()
-        _compile(dest, list(sources), units)
+        _compile(dest, list(sources), units, say)
         info["timings"]["compile_s"] = time.perf_counter() - t2
         for name in list(sources) + ["kernels.so"]:
             info["files"][name] = _sha(dest / name)
@@ -133,11 +138,13 @@ def _generate(model, level: int, backend: str, dest: Path) -> dict:
     return info
 
 
-def _compile(dest: Path, sources, workers):
-    """Compile the sources to objects in parallel, then link ``kernels.so``."""
-    from concurrent.futures import ThreadPoolExecutor
+def _compile(dest: Path, sources, workers, say=None):
+    """Compile the sources to objects in parallel, then link ``kernels.so``; ``say``
+    gets a line as each file is done, with an estimate of the time left."""
+    from concurrent.futures import ThreadPoolExecutor, as_completed
 
     cc = find_compiler()
+    t0 = time.perf_counter()
 
     def run(cmd):
         r = subprocess.run(cmd, capture_output=True, text=True)
@@ -147,7 +154,13 @@ def _compile(dest: Path, sources, workers):
     objs = [str(dest / (Path(s).stem + ".o")) for s in sources]
     cmds = [[cc, "-O2", "-fPIC", "-std=c99", "-c", "-o", o, str(dest / s)] for s, o in zip(sources, objs)]
     with ThreadPoolExecutor(max_workers=workers) as ex:
-        list(ex.map(run, cmds))
+        futures = [ex.submit(run, c) for c in cmds]
+        for done, f in enumerate(as_completed(futures), 1):
+            f.result()
+            if say and len(cmds) > 1:
+                elapsed = time.perf_counter() - t0
+                left = elapsed / done * (len(cmds) - done) if done < len(cmds) else 0.0
+                say(f"  compiled {done}/{len(cmds)} files in {elapsed:.1f} s (~{left:.0f} s left)")
     run([cc, "-shared", "-o", str(dest / "kernels.so"), *objs, "-lm"])
     for o in objs:
         os.unlink(o)
@@ -168,8 +181,9 @@ def _valid_entry(path: Path, model_hash: str, backend: str) -> dict | None:
         return None
 
 
-def _entry(model, level: int, backend: str):
-    """Load (or generate into) the cache entry; returns (path, manifest, was_cached)."""
+def _entry(model, level: int, backend: str, progress=None):
+    """Load (or generate into) the cache entry; returns (path, manifest, was_cached).
+    ``progress(message)`` hears about generation (never called for a cache hit)."""
     h = model.hash()
     path = cache_root() / f"{h[:24]}-g{GENERATOR_VERSION}-L{level}-{backend}"
     info = _valid_entry(path, h, backend)
@@ -178,7 +192,7 @@ def _entry(model, level: int, backend: str):
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=path.name + ".tmp", dir=path.parent))
     try:
-        info = _generate(model, level, backend, tmp)
+        info = _generate(model, level, backend, tmp, progress)
         if path.exists():
             shutil.rmtree(path, ignore_errors=True)
         try:
@@ -198,8 +212,8 @@ def _entry(model, level: int, backend: str):
 class _Level:
     """The kernels of one level: callables returning dicts of named blocks."""
 
-    def __init__(self, model, level, backend):
-        self.path, self.info, self.cached = _entry(model, level, backend)
+    def __init__(self, model, level, backend, progress=None):
+        self.path, self.info, self.cached = _entry(model, level, backend, progress)
         self.backend = backend
         self._np_module = None
         self.lib = None
@@ -242,9 +256,14 @@ class Kernels:
         self.backend = backend
         self._levels = {}
 
-    def level(self, n) -> _Level:
+    def level(self, n, progress=None) -> _Level:
+        """The kernels of derivative level ``n`` (2: L and h to second order, the VI;
+        3: third order, for Newton's second derivatives; 4: the continuous Newton),
+        loaded from the cache or generated. ``progress(message)`` is called with a line
+        at each stage of a generation (derive, print, each compiled file with the time
+        left), and not at all on a cache hit."""
         if n not in self._levels:
-            self._levels[n] = _Level(self.model, n, self.backend)
+            self._levels[n] = _Level(self.model, n, self.backend, progress)
         return self._levels[n]
 
     @property
