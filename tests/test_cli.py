@@ -59,3 +59,20 @@ def test_optimize_continuous_short_clip(tmp_path):
     assert r["q"].shape == (51, 4) and r["x_c"].shape == (51, 8) and r["u_c"].shape == (51, 2)
     assert r["tension"].shape == (51, 1) and meta["strings"]["string"]["min_tension_N"] > 0
     assert (out / "recording.rrd").stat().st_size > 1000
+
+
+def test_optimize_within_a_stand_gives_a_result_its_preflight_accepts(tmp_path, capsys):
+    from vitraj.playback.preflight import prepare_sequence
+    from vitraj.playback.result import load_result
+    from vitraj.playback.stand import load_stand
+
+    out = tmp_path / "held"
+    assert main(["optimize", "--duration", "2.5", "--stand", "models/stand_marionette_arm.toml",
+                 "--out", str(out), "-q", "--no-figures"]) == 0
+    seq = prepare_sequence(load_result(out), load_stand("models/stand_marionette_arm.toml"))
+    assert seq.x.shape == (251, 2)
+    assert main(["optimize", "--method", "continuous", "--stand", "models/stand_marionette_arm.toml",
+                 "--out", str(tmp_path / "c"), "-q"]) == 2
+    assert "--stand works with --method discrete" in capsys.readouterr().err
+    assert main(["optimize", "--duration", "0.5", "--stand", str(tmp_path / "missing.toml"),
+                 "--out", str(tmp_path / "m"), "-q"]) == 2

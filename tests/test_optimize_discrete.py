@@ -8,7 +8,7 @@ from tests import builders
 from vitraj.dynamics.discrete import DiscreteSystem
 from vitraj.dynamics.vi import MidpointVI, project_configuration
 from vitraj.model.model import ModelBuilder
-from vitraj.optimize.cost import TrackingCost, kinematic_acceleration_weights
+from vitraj.optimize.cost import SoftLimits, TrackingCost, kinematic_acceleration_weights
 from vitraj.optimize.discrete import DiscreteProblem, initial_trajectory
 from vitraj.optimize.pronto import OptimizationWarning, Schedule
 
@@ -102,18 +102,24 @@ def test_kinematic_acceleration_weights_equal_their_definition():
     assert np.isclose(cost.value(ref.X, ref.U), 0.5 * np.sum(w * acc ** 2), rtol=1e-7)
 
 
-@pytest.mark.parametrize("with_cross", [False, True])
+@pytest.mark.parametrize("with_cross", [False, True, "limits"])
 def test_cost_derivative_matches_finite_differences(with_cross):
     arm, sysd, ref, q0 = _arm_problem(N=60)
     Q = np.diag([100, 100, 0.01, 0.01, 0.0, 0.0, 0.01, 0.01])
     R = np.diag([0.01, 0.01])
-    S = None
+    S = limits = None
     if with_cross:
         Qa, S, Ra = kinematic_acceleration_weights(sysd, 1e-4)
         Q, R = Q + Qa, R + Ra
-    cost = TrackingCost(ref.X, ref.U, Q=Q, R=R, S=S)
-    prob = DiscreteProblem(sysd, cost)
     eta = initial_trajectory(sysd, q0, 60)
+    if with_cross == "limits":
+        # soft bounds on both string inputs, active at the initial (held) strings
+        rho0 = eta.U[0, sysd.nu:]
+        limits = SoftLimits(np.zeros((2, sysd.nx)), np.eye(sysd.nU)[sysd.nu:], lower=rho0 + [0.01, -1.0],
+                            upper=rho0 + [1.0, -0.02], weight=[50.0, 80.0])
+        assert limits.value(eta.X[:-1], eta.U) > 0
+    cost = TrackingCost(ref.X, ref.U, Q=Q, R=R, S=S, limits=limits)
+    prob = DiscreteProblem(sysd, cost)
     lin = prob.linearize(eta)
     K = prob.projection_gains(eta, lin)
     for method in ("steepest", "quasi-newton"):

@@ -24,6 +24,10 @@ def _say(args, *msg):
         print(*msg, flush=True)
 
 
+class UsageError(ValueError):
+    """Options that do not go together (exit status 2)."""
+
+
 def _load(path):
     from .model.files import load_model
 
@@ -101,6 +105,13 @@ def cmd_optimize(args):
     for level in (2, 3) if args.method == "discrete" else (2, 3, 4):
         m.kernels().level(level, progress=lambda msg: _say(args, f"  {m.name} kernels, {msg}"))
     _say(args, f"model {m.name}: kernels ready ({m.kernels().backend} backend) in {time.perf_counter() - t0:.2f} s")
+    stand = None
+    if args.stand:
+        if args.method != "discrete":
+            raise UsageError("--stand works with --method discrete (the continuous optimizer has no input limits)")
+        from .playback.stand import load_stand
+
+        stand = load_stand(args.stand)
     anim = read_animation(anim_path)
     mapping = load_mapping(map_path)
     desired = desired_trajectory(anim, mapping, m, args.dt, duration=args.duration)
@@ -123,7 +134,8 @@ def cmd_optimize(args):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if args.method == "discrete":
-            run = run_tracking(m, desired, args.dt, max_iter=args.max_iter, observers=[progress, log])
+            run = run_tracking(m, desired, args.dt, max_iter=args.max_iter, observers=[progress, log],
+                               stand=stand)
         else:
             run = run_tracking_continuous(m, desired, max_iter=args.max_iter, observers=[progress, log])
     res = run.result
@@ -165,6 +177,9 @@ def cmd_optimize(args):
             "final_cost": res.cost, "initial_cost": float(run.cost.value(run.eta0.X, run.eta0.U) if args.method == "discrete"
                                    else run.system.cost(run.eta0)),
             "optimizer_time_s": res.total_time, "strings": meta_strings,
+            "stand": str(args.stand) if stand is not None else None,
+            "stand_limit_violation_max": (run.cost.limits.worst(res.trajectory.X[:-1], res.trajectory.U)
+                                          if stand is not None else None),
             "backend": m.kernels().backend, "version": __version__}
     extra = {} if args.no_figures else figure_writers(arrays, m, meta)
     extra["recording.rrd"] = lambda p: write_recording(p, arrays, m, history=log, meta=meta)
@@ -200,6 +215,8 @@ def build_parser():
     s.add_argument("--dt", type=float, default=0.01, help="time step in s (default 0.01)")
     s.add_argument("--duration", type=float, default=None, help="seconds of animation to use (default: all)")
     s.add_argument("--max-iter", type=int, default=100)
+    s.add_argument("--stand", help="stand file: keep the string inputs within its axis limits "
+                                   "(soft limits at 90%%), so that `vitraj play` accepts the result")
     s.add_argument("--out", default="out/optimize", help="output directory (default out/optimize)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     common(s)
@@ -230,10 +247,11 @@ def main(argv=None):
     from .animation.errors import AnimationFileError
     from .dynamics.vi import ConvergenceError
     from .model.model import ModelError
+    from .playback.stand import StandFileError
 
     try:
         return {"inspect": cmd_inspect, "simulate": cmd_simulate, "optimize": cmd_optimize}[args.command](args)
-    except (ModelError, AnimationFileError, FileNotFoundError) as exc:
+    except (ModelError, AnimationFileError, StandFileError, UsageError, FileNotFoundError) as exc:
         print(f"vitraj {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except ConvergenceError as exc:

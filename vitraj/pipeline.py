@@ -17,7 +17,7 @@ from .dynamics.discrete import DiscreteSystem
 from .dynamics.strings import world_points
 from .dynamics.vi import MidpointVI, project_configuration
 from .model.elements import DistanceConstraint
-from .optimize.cost import TrackingCost, kinematic_acceleration_weights
+from .optimize.cost import SoftLimits, TrackingCost, kinematic_acceleration_weights
 from .optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
 
 def models_dir() -> Path:
@@ -54,7 +54,7 @@ class TrackingRun:
 
 
 def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocity_weight=0.01,
-                     input_weight=1e-3, kinematic_acceleration_weight=1e-3, tol=1e-11):
+                     input_weight=1e-3, kinematic_acceleration_weight=1e-3, tol=1e-11, stand=None):
     """Discrete system, tracking cost and initial trajectory for a desired trajectory.
 
     Weights (½ convention, :mod:`vitraj.optimize.cost`): each configuration its
@@ -69,7 +69,11 @@ def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocit
     The default 1e-3 was chosen on the bundled waving run, where weights 1e-5 / 1e-4 /
     1e-3 / 1e-2 take >100 / 26 / 12 / 17 iterations to rms angle errors of 0.011 /
     0.012 / 0.016 / 0.030 rad. Below 1e-3 the optimum whips the string (accelerations
-    of 35-290 m/s^2) and makes it push (negative tension) for about 0.1 s at a time."""
+    of 35-290 m/s^2) and makes it push (negative tension) for about 0.1 s at a time.
+
+    ``stand`` (a :class:`vitraj.playback.stand.Stand`), if given, adds
+    :func:`stand_limits`: the optimized string inputs then stay within its axes' limits
+    and the result can be played on it."""
     vi = MidpointVI(model, dt, tol=tol)
     system = DiscreteSystem(vi)
     qd = desired.q
@@ -78,16 +82,55 @@ def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocit
     wv = np.full(system.nk, kinematic_velocity_weight)
     Q = np.diag(np.concatenate([wq, np.full(system.nd, momentum_weight), wv]))
     R = np.diag(np.concatenate([np.full(system.nu, input_weight), np.full(system.nk, input_weight)]))
+    limits = None if stand is None else stand_limits(system, stand)
     if kinematic_acceleration_weight:
         Qa, Sa, Ra = kinematic_acceleration_weights(system, kinematic_acceleration_weight)
-        cost = TrackingCost(Xd, Ud, Q=Q + Qa, R=R + Ra, S=Sa, P1=Q)
+        cost = TrackingCost(Xd, Ud, Q=Q + Qa, R=R + Ra, S=Sa, P1=Q, limits=limits)
     else:
-        cost = TrackingCost(Xd, Ud, Q=Q, R=R)
+        cost = TrackingCost(Xd, Ud, Q=Q, R=R, limits=limits)
     q0 = consistent_pose(model, qd[0])
     eta0 = initial_trajectory(system, q0, len(qd) - 1)
     weights = {"Q": np.diag(Q).tolist(), "R": np.diag(R).tolist(),
                "kinematic_acceleration": kinematic_acceleration_weight}
     return system, cost, eta0, weights
+
+
+def stand_limits(system, stand, margin=0.9, weight=1e3) -> SoftLimits:
+    """Soft limits that keep the string inputs within a stand's axis limits.
+
+    For every axis of ``stand`` (:class:`vitraj.playback.stand.Stand`) that drives a
+    kinematic configuration ``j`` of ``system``: its position ``rho_k[j] = q_{k+1}[j]``
+    within the axis range shrunk about its centre to ``margin`` of its width, its
+    velocity ``(rho_k[j] - q_k[j]) / dt`` and acceleration
+    ``(rho_k[j] - q_k[j] - dt v_k[j]) / dt^2`` within ``margin`` of the axis maxima --
+    the finite differences the playback preflight checks. Each row is weighted
+    ``weight / scale^2`` (scale: the range or the maximum), so ``weight`` is the
+    penalty of a violation as large as the limit itself, per step (½ convention).
+    """
+    nq, nd, nk, nu, dt = system.nq, system.nd, system.nk, system.nu, system.dt
+    kin = [system.model.config_names[i] for i in system.K]
+    CX, CU, lo, hi, w, names = [], [], [], [], [], []
+
+    def row(j, x_q, x_v, u_rho, low, high, scale, name):
+        cx, cu = np.zeros(system.nx), np.zeros(system.nU)
+        cx[system.K[j]] = x_q
+        cx[nq + nd + j] = x_v
+        cu[nu + j] = u_rho
+        CX.append(cx), CU.append(cu), lo.append(low), hi.append(high), w.append(weight / scale ** 2)
+        names.append(name)
+
+    for ax in stand.axes:
+        if ax.drives not in kin:
+            raise ValueError(f"stand {stand.name!r}: axis {ax.name!r} drives {ax.drives!r}, which is not a "
+                             f"kinematic configuration of {system.model.name!r} ({', '.join(kin)})")
+        j = kin.index(ax.drives)
+        centre, half = 0.5 * (ax.position_min + ax.position_max), 0.5 * (ax.position_max - ax.position_min)
+        row(j, 0.0, 0.0, 1.0, centre - margin * half, centre + margin * half, 2 * half, f"{ax.drives} position")
+        vmax, amax = margin * ax.velocity_max, margin * ax.acceleration_max
+        row(j, -1.0 / dt, 0.0, 1.0 / dt, -vmax, vmax, ax.velocity_max, f"{ax.drives} velocity")
+        row(j, -1.0 / dt ** 2, -1.0 / dt, 1.0 / dt ** 2, -amax, amax, ax.acceleration_max,
+            f"{ax.drives} acceleration")
+    return SoftLimits(np.array(CX), np.array(CU), lo, hi, w, names)
 
 
 def tracking_optimizer(system, cost):
@@ -97,9 +140,10 @@ def tracking_optimizer(system, cost):
 
 
 def run_tracking(model, desired, dt, schedule=(("steepest", 4), ("newton", None)), max_iter=100,
-                 observers=(), **options):
-    """Optimize ``model`` to track ``desired`` (a DesiredTrajectory). Returns TrackingRun."""
-    system, cost, eta0, weights = tracking_problem(model, desired, dt)
+                 observers=(), stand=None, **options):
+    """Optimize ``model`` to track ``desired`` (a DesiredTrajectory), within ``stand``'s
+    limits if given (:func:`tracking_problem`). Returns TrackingRun."""
+    system, cost, eta0, weights = tracking_problem(model, desired, dt, stand=stand)
     problem = tracking_optimizer(system, cost)
     result = problem.solve(eta0, schedule=list(schedule), max_iter=max_iter, observers=observers, **options)
     return TrackingRun(model, system, desired, cost, eta0, result, weights)

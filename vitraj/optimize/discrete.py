@@ -81,20 +81,21 @@ class DiscreteProblem:
             Q, R, P = np.eye(nx), np.eye(nU), np.eye(nx)
             S = None
         elif method == "quasi-newton":
-            Q, R, P, S = c.Q, c.R, c.P1, c.S
+            Q, S, R, P = c.hessians(eta.X, eta.U)
         elif method == "newton":
             z = self.adjoint(eta, lin, K)
             fXX, fXU, fUU = self.system.second_derivatives(lin, z[1:])
             fXX = 0.5 * (fXX + np.swapaxes(fXX, 1, 2))
             fUU = 0.5 * (fUU + np.swapaxes(fUU, 1, 2))
-            S0 = 0.0 if c.S is None else c.S
+            cQ, cS, cR, cP = c.hessians(eta.X, eta.U)
+            S0 = 0.0 if cS is None else cS
             # Exact Newton (theta = 1) when its model is positive definite on the tangent
             # space; otherwise the dynamics' curvature is scaled by theta = 1/2, 1/4, ...
             # (between Newton and quasi-Newton), the largest that is; recorded.
             theta, first_error = 1.0, None
             while True:
                 try:
-                    sol = riccati(A, B, c.Q + theta * fXX, c.R + theta * fUU, c.P1, S=S0 + theta * fXU,
+                    sol = riccati(A, B, cQ + theta * fXX, cR + theta * fUU, cP, S=S0 + theta * fXU,
                                   a=a, b=b, r_N=rN)
                     break
                 except NotPositiveDefiniteError as exc:
