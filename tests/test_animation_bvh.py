@@ -195,14 +195,25 @@ def test_shipped_wave_skeleton_is_the_generators_output():
                                   "RightUpperArm", "RightForearm", "LeftThigh", "LeftShin",
                                   "RightThigh", "RightShin"}
     assert all(j.rotation_order == "ZXY" and len(j.channels) == 3 for j in b.joints[1:])
-    # the left hand rises above the shoulder while waving, and hangs at the ends
+    # the left arm waves in front of the body, in its sagittal plane (the marionette's
+    # elbow is a pitch joint); the hand is in front of the shoulder at rest (forearm
+    # lifted), rises to about shoulder height while waving, and the clip ends as it starts
     hand = b.end_site_positions()["LeftForearm"]
     shoulder = b.joint_positions()[:, b.joint_index("LeftUpperArm")]
-    assert hand[0, 1] < shoulder[0, 1] - 0.4 and hand[-1, 1] < shoulder[-1, 1] - 0.4
-    assert np.max(hand[:, 1] - shoulder[:, 1]) > 0.1
-    # the feet stay on the ground (y = 0) within the small sway
+    rel = hand - shoulder
+    np.testing.assert_allclose(rel[-1], rel[0], atol=1e-9)
+    assert rel[0, 1] < -0.4 and rel[0, 2] > 0.2
+    assert -0.1 < rel[:, 1].max() < 0.0 and rel[:, 2].max() > 0.3
+    assert np.abs(rel[:, 0]).max() < 0.01          # only the torso's roll takes it out of plane
+    left_x = [c for c in b.channel_names if c.startswith(("LeftUpperArm.", "LeftForearm."))]
+    values = b.to_animation(left_x).evaluate(b.times)
+    moving = {c for c, col in zip(left_x, values.T) if np.ptp(col) > 1e-9}
+    assert moving == {"LeftUpperArm.Xrotation", "LeftForearm.Xrotation"}
+    # the right arm and the legs hold the rest pose: their hands and feet move only with the torso
+    rhand = b.end_site_positions()["RightForearm"] - b.joint_positions()[:, b.joint_index("RightUpperArm")]
+    assert np.ptp(rhand[:, 1]) < 1e-3
     feet = np.stack([b.end_site_positions()[n] for n in ("LeftShin", "RightShin")])
-    assert np.all(np.abs(feet[..., 1]) < 0.01)
+    assert np.ptp(feet[..., 1]) < 0.01 and np.ptp(feet[..., 2]) < 1e-9
 
 
 # ------------------------------------------------------------------ errors

@@ -111,14 +111,114 @@ def test_waving_arm_mapping_on_the_marionette_arm():
 
 
 def test_bvh_channels_map_like_keyframe_channels():
-    clip = read_bvh(MODELS / "wave_skeleton.bvh").to_animation("LeftUpperArm.*")
-    m = Mapping([ChannelMap("LeftUpperArm.Zrotation", "shoulder", weight=10.0)])
+    clip = read_bvh(MODELS / "wave_skeleton.bvh").to_animation("LeftForearm.*")
+    m = Mapping([ChannelMap("LeftForearm.Xrotation", "elbow", sign=-1, weight=10.0)])
     d = desired_trajectory(clip, m, ARM, 0.01)
     assert d.t[-1] == pytest.approx(4.0)
-    np.testing.assert_allclose(d.q[::10, 0][:5], np.deg2rad(
-        read_bvh(MODELS / "wave_skeleton.bvh").channel("LeftUpperArm.Zrotation")[:15:3]),
+    np.testing.assert_allclose(d.q[::10, 1][:5], -np.deg2rad(
+        read_bvh(MODELS / "wave_skeleton.bvh").channel("LeftForearm.Xrotation")[:15:3]),
         atol=1e-6)
-    assert 1.2 < d.q[:, 0].max() < 1.4
+    assert 1.85 < d.q[:, 1].max() < 1.95
+
+
+# ------------------------------------------- the shipped clip on the 3-D marionette
+def _hand_string_statics(a, b):
+    """Closed-form statics of a marionette3d arm in its sagittal plane (geometry and
+    masses of models/marionette3d.toml written out: upper arm 0.16 m, 0.06 kg; forearm
+    0.18 m, 0.05 kg; uniform): upper arm ``a`` forward of vertical, forearm ``b``
+    relative to it, held at rest by a string at the hand. Returns the hand force
+    ``(F_forward, F_up)``, the string's angle from vertical and its angle to the forearm
+    (degrees; near 0 the string cannot turn the elbow)."""
+    l1, l2, m1, m2, g = 0.16, 0.18, 0.06, 0.05, 9.81
+    phi = a + b
+    J = np.array([[l1 * np.cos(a) + l2 * np.cos(phi), l2 * np.cos(phi)],
+                  [l1 * np.sin(a) + l2 * np.sin(phi), l2 * np.sin(phi)]])
+    dV = g * np.array([m1 * l1 / 2 * np.sin(a) + m2 * (l1 * np.sin(a) + l2 / 2 * np.sin(phi)),
+                       m2 * l2 / 2 * np.sin(phi)])
+    F = np.linalg.solve(J.T, dV)
+    forearm = np.array([np.sin(phi), -np.cos(phi)])
+    return F, np.degrees(np.arctan2(F[0], F[1])), np.degrees(np.arccos(abs(F @ forearm) / np.linalg.norm(F)))
+
+
+def _wave_desired(duration=None):
+    names = ["torso_x", "torso_y", "torso_z", "torso_yaw", "torso_pitch", "torso_roll", "neck_yaw",
+             "neck_pitch", "l_shoulder_pitch", "l_shoulder_roll", "l_elbow", "r_shoulder_pitch",
+             "r_shoulder_roll", "r_elbow", "l_hip_pitch", "l_hip_roll", "l_knee", "r_hip_pitch",
+             "r_hip_roll", "r_knee"] + [f"{s}_string_{c}" for s in ("head", "l_hand", "r_hand", "l_knee",
+                                                                  "r_knee", "back") for c in ("x", "y", "length")]
+    return desired_trajectory(read_animation(MODELS / "wave_skeleton.bvh"),
+                              load_mapping(MODELS / "wave_skeleton_marionette3d.map.toml"), StandIn(names), 0.01,
+                              duration=duration)
+
+
+def test_wave_skeleton_maps_rotations_onto_joints_that_turn_the_same_way():
+    m = load_mapping(MODELS / "wave_skeleton_marionette3d.map.toml")
+    for e in m.entries:
+        axis = e.channel.rsplit(".", 1)[1]
+        if axis == "Xrotation":        # about the character's left: the marionette's pitch joints
+            assert e.config.endswith(("pitch", "elbow", "knee")), e
+        elif axis == "Zrotation":      # about forward: roll
+            assert e.config.endswith("roll"), e
+        assert e.gain == 1.0
+    assert {e.config for e in m.entries} >= {"l_shoulder_pitch", "l_elbow"}
+
+
+def test_wave_skeleton_arm_poses_are_ones_a_hand_string_can_hold():
+    # Every pose of the left arm in the mapped clip (all 4 s) can be held at rest by its
+    # hand string pulling up from the control bar, within 45 degrees of vertical and at
+    # least 20 degrees away from the forearm. The marionette's torso leans forward by the
+    # map's torso_pitch nominal, which adds to the upper arm's angle from vertical.
+    d = _wave_desired()
+    lean = d["torso_pitch"][0]
+    a, b = -(d["l_shoulder_pitch"] + lean), -d["l_elbow"]
+    assert 0.25 < a.max() < 0.4 and 1.85 < b.max() < 1.95
+    out = np.array([(F[1], up, fore) for F, up, fore in (_hand_string_statics(x, y) for x, y in zip(a, b))])
+    assert out[:, 0].min() > 0.2           # N, always pulling up
+    assert np.abs(out[:, 1]).max() < 45.0
+    assert out[:, 2].min() > 20.0
+    # the rest pose is held with the forearm lifted; the right arm holds it throughout
+    assert b[0] == pytest.approx(b[-1]) and b[0] > 0.6
+    np.testing.assert_allclose(d["r_elbow"], d["l_elbow"][0], atol=1e-9)
+    # what the old clip asked for: a nearly straight raised arm needs the string to push
+    # down, and a forearm pointing straight up leaves the string along it
+    assert _hand_string_statics(0.15, 0.1)[0][1] < 0
+    assert _hand_string_statics(1.2, 1.9)[2] < 2.0
+
+
+def test_wave_skeleton_legs_hang_from_their_knee_strings():
+    # nothing holds a shin but its knee: at rest it hangs vertical (knee = -(torso pitch + hip))
+    d = _wave_desired()
+    lean = d["torso_pitch"][0]
+    for side in ("l", "r"):
+        np.testing.assert_allclose(d[f"{side}_knee"] + d[f"{side}_hip_pitch"] + lean, 0.0, atol=1e-3)
+        assert d[f"{side}_hip_pitch"].max() + lean < -0.2      # thigh lifted: the knee string pulls
+
+
+def test_wave_skeleton_rest_pose_is_the_marionettes_static_equilibrium():
+    # The clip starts in the pose the strings hold at rest (the map's nominals): the model's
+    # static equilibrium from it does not move, every string pulls, and the string
+    # constraints are well conditioned there (the standing pose, limbs straight under
+    # vertical strings, is singular).
+    from vitraj.dynamics.strings import world_points
+    from vitraj.dynamics.vi import static_equilibrium
+    from vitraj.model.elements import DistanceConstraint
+    from vitraj.model.files import load_model
+    from vitraj.pipeline import consistent_pose
+
+    model = load_model(MODELS / "marionette3d.toml")
+    d = _wave_desired(duration=0.1)
+    assert list(d.config_names) == list(model.config_names)
+    q0 = consistent_pose(model, d.q[0])
+    np.testing.assert_allclose(q0[model.kinematic_indices], d.q[0, model.kinematic_indices], atol=2e-4)
+    q, lam = static_equilibrium(model, q0)
+    assert np.abs(q - q0).max() < 1e-3
+    strings = [c for c in model.constraints if isinstance(c, DistanceConstraint)]
+    rows = np.cumsum([0] + [c.size for c in model.constraints])[:-1]
+    tension = {c.name: -2 * np.linalg.norm(np.subtract(*world_points(model, q, [c.a, c.b]))) * lam[r]
+               for c, r in zip(model.constraints, rows) if isinstance(c, DistanceConstraint)}
+    assert len(tension) == len(strings) and min(tension.values()) > 0.2, tension
+    Dh = model.kernels().con1(q)["Dh"][:, model.dynamic_indices]
+    assert np.linalg.svd(Dh / np.linalg.norm(Dh, axis=1, keepdims=True), compute_uv=False)[-1] > 0.05
 
 
 def test_desired_trajectory_checks_shapes():
