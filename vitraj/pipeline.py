@@ -62,7 +62,8 @@ def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocit
     are derived from the desired motion); kinematic velocities
     ``kinematic_velocity_weight`` (desired 0 for free strings: it keeps string motion
     smooth); inputs ``input_weight`` (force inputs toward 0, ``rho`` toward the
-    nominal string values); kinematic accelerations ``kinematic_acceleration_weight``
+    nominal string values); kinematic accelerations ``kinematic_acceleration_weight`` (scalar
+    or one per kinematic configuration)
     (:func:`~vitraj.optimize.cost.kinematic_acceleration_weights`: smooth string motion,
     as the continuous formulation's input weight gives).
 
@@ -83,7 +84,7 @@ def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocit
     Q = np.diag(np.concatenate([wq, np.full(system.nd, momentum_weight), wv]))
     R = np.diag(np.concatenate([np.full(system.nu, input_weight), np.full(system.nk, input_weight)]))
     limits = None if stand is None else stand_limits(system, stand)
-    if kinematic_acceleration_weight:
+    if np.any(np.asarray(kinematic_acceleration_weight, dtype=float) != 0):
         Qa, Sa, Ra = kinematic_acceleration_weights(system, kinematic_acceleration_weight)
         cost = TrackingCost(Xd, Ud, Q=Q + Qa, R=R + Ra, S=Sa, P1=Q, limits=limits)
     else:
@@ -91,7 +92,7 @@ def tracking_problem(model, desired, dt, momentum_weight=1e-3, kinematic_velocit
     q0 = consistent_pose(model, qd[0])
     eta0 = initial_trajectory(system, q0, len(qd) - 1)
     weights = {"Q": np.diag(Q).tolist(), "R": np.diag(R).tolist(),
-               "kinematic_acceleration": kinematic_acceleration_weight}
+               "kinematic_acceleration": np.asarray(kinematic_acceleration_weight, dtype=float).tolist()}
     return system, cost, eta0, weights
 
 
