@@ -76,3 +76,10 @@ def test_optimize_within_a_stand_gives_a_result_its_preflight_accepts(tmp_path, 
     assert "--stand works with --method discrete" in capsys.readouterr().err
     assert main(["optimize", "--duration", "0.5", "--stand", str(tmp_path / "missing.toml"),
                  "--out", str(tmp_path / "m"), "-q"]) == 2
+    assert main(["optimize", "--method", "continuous", "--min-tension", "0.5",
+                 "--out", str(tmp_path / "c"), "-q"]) == 2
+    floor = tmp_path / "floor"
+    assert main(["optimize", "--duration", "1.0", "--min-tension", "0.5", "--out", str(floor), "-q",
+                 "--no-figures"]) == 0
+    meta = json.loads((floor / "result.json").read_text())
+    assert meta["weights"]["min_tension_N"] == 0.5 and meta["strings"]["string"]["pushing_s"] == 0.0

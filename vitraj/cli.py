@@ -112,6 +112,8 @@ def cmd_optimize(args):
         from .playback.stand import load_stand
 
         stand = load_stand(args.stand)
+    if args.min_tension is not None and args.method != "discrete":
+        raise UsageError("--min-tension works with --method discrete")
     anim = read_animation(anim_path)
     mapping = load_mapping(map_path)
     desired = desired_trajectory(anim, mapping, m, args.dt, duration=args.duration)
@@ -135,7 +137,7 @@ def cmd_optimize(args):
         warnings.simplefilter("ignore")
         if args.method == "discrete":
             run = run_tracking(m, desired, args.dt, max_iter=args.max_iter, observers=[progress, log],
-                               stand=stand)
+                               stand=stand, min_tension=args.min_tension)
         else:
             run = run_tracking_continuous(m, desired, max_iter=args.max_iter, observers=[progress, log])
     res = run.result
@@ -217,6 +219,8 @@ def build_parser():
     s.add_argument("--max-iter", type=int, default=100)
     s.add_argument("--stand", help="stand file: keep the string inputs within its axis limits "
                                    "(soft limits at 90%%), so that `vitraj play` accepts the result")
+    s.add_argument("--min-tension", type=float, default=None, metavar="N",
+                   help="keep every string's tension above N newtons (a soft floor: strings only pull)")
     s.add_argument("--out", default="out/optimize", help="output directory (default out/optimize)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     common(s)

@@ -19,6 +19,7 @@ from .dynamics.vi import MidpointVI, project_configuration
 from .model.elements import DistanceConstraint
 from .optimize.cost import SoftLimits, TrackingCost, kinematic_acceleration_weights
 from .optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
+from .optimize.tension import TensionFloor
 
 def models_dir() -> Path:
     """The shipped ``models/`` folder (see :func:`vitraj.model.files.models_dir`)."""
@@ -134,18 +135,30 @@ def stand_limits(system, stand, margin=0.9, weight=1e3) -> SoftLimits:
     return SoftLimits(np.array(CX), np.array(CU), lo, hi, w, names)
 
 
-def tracking_optimizer(system, cost):
+def tracking_optimizer(system, cost, min_tension=None, tension_weight=0.1):
     """The :class:`DiscreteProblem` of :func:`run_tracking` (projection weights: the
-    cost's own)."""
-    return DiscreteProblem(system, cost)
+    cost's own), with a :class:`~vitraj.optimize.tension.TensionFloor` on every string
+    at ``min_tension`` [N] if given.
+
+    ``tension_weight`` [1/N^2 per step]: a string's tension reacts to its input as
+    m/dt^2 (a 1 mm move in one step changes it by about 5 N on the arm), so heavier
+    floors make the problem stiff. On the waving arm within the bundled stand, a 0.5 N
+    floor with weight 0.1 / 1 takes 34 / 43 iterations; with 30 the line search fails
+    in the 4th (steepest) iteration."""
+    floor = None if min_tension is None else TensionFloor(system, min_tension, tension_weight)
+    return DiscreteProblem(system, cost, tension_floor=floor)
 
 
 def run_tracking(model, desired, dt, schedule=(("steepest", 4), ("newton", None)), max_iter=100,
-                 observers=(), stand=None, **options):
+                 observers=(), stand=None, min_tension=None, **options):
     """Optimize ``model`` to track ``desired`` (a DesiredTrajectory), within ``stand``'s
-    limits if given (:func:`tracking_problem`). Returns TrackingRun."""
+    limits if given (:func:`tracking_problem`) and keeping every string's tension above
+    ``min_tension`` [N] if given (:func:`tracking_optimizer`). The schedule is the seed
+    paper's: steepest descent for 4 iterations, then Newton. Returns TrackingRun."""
     system, cost, eta0, weights = tracking_problem(model, desired, dt, stand=stand)
-    problem = tracking_optimizer(system, cost)
+    problem = tracking_optimizer(system, cost, min_tension=min_tension)
+    if min_tension is not None:
+        weights["min_tension_N"] = float(min_tension)
     result = problem.solve(eta0, schedule=list(schedule), max_iter=max_iter, observers=observers, **options)
     return TrackingRun(model, system, desired, cost, eta0, result, weights)
 

@@ -36,12 +36,15 @@ class DiscreteProblem:
     cost : TrackingCost
     Q_proj, R_proj, P_proj, S_proj : projection LQR weights (default: the cost's Q, R,
         P1 and S; a singular R gets a 1e-6 ridge so the gains exist)
+    tension_floor : TensionFloor, optional
+        Adds its penalty to the cost (:mod:`vitraj.optimize.tension`).
     """
 
     def __init__(self, system: DiscreteSystem, cost: TrackingCost, Q_proj=None, R_proj=None, P_proj=None,
-                 S_proj=None):
+                 S_proj=None, tension_floor=None):
         self.system = system
         self.cost_fn = cost
+        self.tension_floor = tension_floor
         N, nx, nU = cost.N, system.nx, system.nU
         # default projection weights: the cost's own (as trep does); R must be
         # positive definite for the gains to exist, so a singular R gets a small ridge
@@ -58,7 +61,23 @@ class DiscreteProblem:
     newton_min_theta = 1.0 / 64
 
     def cost(self, eta: DiscreteTrajectory) -> float:
-        return self.cost_fn.value(eta.X, eta.U)
+        g = self.cost_fn.value(eta.X, eta.U)
+        return g if self.tension_floor is None else g + self.tension_floor.value(eta)
+
+    def _gradients(self, eta, lin):
+        a, b, rN = self.cost_fn.gradients(eta.X, eta.U)
+        if self.tension_floor is not None:
+            ta, tb = self.tension_floor.gradients(eta, lin)
+            a, b = a + ta, b + tb
+        return a, b, rN
+
+    def _hessians(self, eta, lin):
+        Q, S, R, P = self.cost_fn.hessians(eta.X, eta.U)
+        if self.tension_floor is not None:
+            HX, HXU, HU = self.tension_floor.hessians(eta, lin)
+            Q, R = Q + HX, R + HU
+            S = HXU if S is None else S + HXU
+        return Q, S, R, P
 
     def linearize(self, eta):
         return self.system.linearize_full(eta)
@@ -69,25 +88,24 @@ class DiscreteProblem:
     def adjoint(self, eta, lin, K):
         """Closed-loop adjoint: ``z_N = m_X``,
         ``z_k = l_X - K_k^T l_U + (A_k - B_k K_k)^T z_{k+1}``; returns (N+1, nx)."""
-        a, b, rN = self.cost_fn.gradients(eta.X, eta.U)
+        a, b, rN = self._gradients(eta, lin)
         return closed_loop_adjoint(lin.A, lin.B, K, a, b, rN)
 
     def descent(self, eta, lin, K, method):
         A, B = lin.A, lin.B
-        c = self.cost_fn
-        a, b, rN = c.gradients(eta.X, eta.U)
+        a, b, rN = self._gradients(eta, lin)
         nx, nU = self.system.nx, self.system.nU
         if method == "steepest":
             Q, R, P = np.eye(nx), np.eye(nU), np.eye(nx)
             S = None
         elif method == "quasi-newton":
-            Q, S, R, P = c.hessians(eta.X, eta.U)
+            Q, S, R, P = self._hessians(eta, lin)
         elif method == "newton":
             z = self.adjoint(eta, lin, K)
             fXX, fXU, fUU = self.system.second_derivatives(lin, z[1:])
             fXX = 0.5 * (fXX + np.swapaxes(fXX, 1, 2))
             fUU = 0.5 * (fUU + np.swapaxes(fUU, 1, 2))
-            cQ, cS, cR, cP = c.hessians(eta.X, eta.U)
+            cQ, cS, cR, cP = self._hessians(eta, lin)
             S0 = 0.0 if cS is None else cS
             # Exact Newton (theta = 1) when its model is positive definite on the tangent
             # space; otherwise the dynamics' curvature is scaled by theta = 1/2, 1/4, ...
