@@ -25,7 +25,17 @@ import numpy as np
 
 from ..model.elements import DistanceConstraint
 
-__all__ = ["world_points", "string_tensions", "continuous_string_tensions", "tension_summary"]
+__all__ = ["string_rows", "world_points", "string_tensions", "continuous_string_tensions", "tension_summary"]
+
+
+def string_rows(model) -> dict:
+    """The model's strings: distance-constraint name -> (constraint, its row in ``lam``)."""
+    rows, offset = {}, 0
+    for c in model.constraints:
+        if isinstance(c, DistanceConstraint):
+            rows[c.name] = (c, offset)
+        offset += c.size
+    return rows
 
 
 def world_points(model, q, points) -> np.ndarray:
@@ -94,12 +104,9 @@ def _lengths_and_rows(model, q, lam):
         raise ValueError(f"q must have shape (N or N+1, {model.nq}) with N = {N} steps; got {q.shape}")
     if lam.shape[1] != model.nc:
         raise ValueError(f"lam must have {model.nc} columns (the model's constraint rows); got {lam.shape[1]}")
-    strings, rows, offset = [], {}, 0
-    for c in model.constraints:
-        if isinstance(c, DistanceConstraint):
-            strings.append(c)
-            rows[c.name] = offset
-        offset += c.size
+    found = string_rows(model)
+    strings = [c for c, _ in found.values()]
+    rows = {name: row for name, (_, row) in found.items()}
     lengths = np.empty((N, len(strings)))
     if strings:
         points = [p for c in strings for p in (c.a, c.b)]

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..model.elements import DistanceConstraint
+from ..dynamics.strings import string_rows
 
 __all__ = ["TensionFloor"]
 
@@ -47,11 +47,7 @@ class TensionFloor:
         if not (np.isfinite(self.weight) and self.weight > 0):
             raise ValueError(f"weight must be positive and finite; got {weight}")
         m = system.model
-        rows, offset = {}, 0
-        for c in m.constraints:
-            if isinstance(c, DistanceConstraint):
-                rows[c.name] = (c, offset)
-            offset += c.size
+        rows = string_rows(m)
         wanted = list(rows) if strings is None else list(strings)
         unknown = [s for s in wanted if s not in rows]
         if unknown:
