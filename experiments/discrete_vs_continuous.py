@@ -35,8 +35,9 @@ momenta from the midpoint rule). Both are tracking costs, without a barrier.
 ``--constrained``: both optimizers keep the string pulling (tension >= 0.1 N) and the
 string origin and length within the bundled stand (``models/stand_marionette_arm.toml``,
 positions, velocities and accelerations within 95 % of its limits), by the barrier
-method (docs/constraints.md; continuous time: docs/continuous.md, section 9), Newton
-from the first iteration; the table adds the smallest tension and the worst violation of
+method (docs/constraints.md; continuous time: docs/continuous.md, section 9), the
+discrete optimizer with Newton from the first iteration, the continuous one after two
+quasi-Newton iterations (each its pipeline's default); the table adds the smallest tension and the worst violation of
 the constraints as each optimizer states them (continuous: at its quadrature nodes and
 at 32 instants per knot interval).
 
@@ -314,8 +315,8 @@ def main(argv=None):
     ap.add_argument("--max-iter", type=int, default=60, help="iteration limit of every optimizer")
     ap.add_argument("--rtol", type=float, default=1e-7, help="continuous projection rtol (atol = rtol/100)")
     ap.add_argument("--schedule", default=None,
-                    help="method:count,... (the last without count), same for both optimizers (default "
-                         "quasi-newton:2,newton; newton with --constrained)")
+                    help="method:count,... (the last without count), same for both optimizers (default: "
+                         "quasi-newton:2,newton; the discrete one newton with --constrained, as the pipeline)")
     ap.add_argument("--constrained", action="store_true",
                     help=f"strings pulling at >= {MIN_TENSION} N and within the bundled stand, both optimizers")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
@@ -330,15 +331,18 @@ def main(argv=None):
         args.out = str(Path(args.render).parent)
         write(args, data["runs"], None, data["passive_energy"])
         return
-    if args.schedule is None:
-        args.schedule = "newton" if args.constrained else "quasi-newton:2,newton"
-    schedule = []
-    for part in args.schedule.split(","):
-        name, _, count = part.partition(":")
-        schedule.append((name, int(count) if count else None))
+    def parse(text):
+        out = []
+        for part in text.split(","):
+            name, _, count = part.partition(":")
+            out.append((name, int(count) if count else None))
+        return out
+
+    c_schedule = parse(args.schedule or "quasi-newton:2,newton")
+    d_schedule = parse(args.schedule or ("newton" if args.constrained else "quasi-newton:2,newton"))
     dts = [float(x) for x in args.dts.split(",")]
     model = load_model(ROOT / "models/marionette_arm.toml")
-    opts = dict(schedule=schedule, max_iter=args.max_iter, atol=1e-9, rtol=1e-10)
+    opts = dict(max_iter=args.max_iter, atol=1e-9, rtol=1e-10)
     if args.verbose:
         opts["observers"] = [lambda rec, problem, eta: print(
             f"    {rec.iteration:3d} {rec.method:12s} cost {rec.cost:.6g} Dg.zeta {rec.dgz:.3e} step "
@@ -353,7 +357,7 @@ def main(argv=None):
     print(f"continuous: setup {setup_c:.2f} s, initial cost {cprob.tracking_cost(eta0):.6g}", flush=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", OptimizationWarning)
-        res = cprob.solve(eta0, **opts)
+        res = cprob.solve(eta0, schedule=c_schedule, **opts)
     row = {"optimizer": "continuous", "dt": None, "knots": len(res.trajectory.t), "iterations": res.iterations,
            "methods": _methods(res), "converged": res.converged, "message": res.message,
            "wall_s": res.total_time, "initial_cost": cprob.tracking_cost(eta0), "history": _history(res),
@@ -371,7 +375,7 @@ def main(argv=None):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", OptimizationWarning)
             dprob = DiscreteProblem(system, cost, constraints=discrete_constraints(system, args.constrained))
-            resd = dprob.solve(eta0d, **opts)
+            resd = dprob.solve(eta0d, schedule=d_schedule, **opts)
         row = {"optimizer": "discrete", "dt": dt, "knots": resd.trajectory.N + 1, "iterations": resd.iterations,
                "methods": _methods(resd), "converged": resd.converged, "message": resd.message,
                "wall_s": resd.total_time, "initial_cost": cost.value(eta0d.X, eta0d.U),
