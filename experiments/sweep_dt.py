@@ -9,8 +9,9 @@ weights: docs/units.md) and the cost of its inputs replayed on a ten times finer
 (``replay_cost``, vitraj.api.replay_cost). The analysis estimates the limit
 ``J(0)`` by Richardson extrapolation of the two finest steps with the observed order
 ``p`` (from the three finest), the discretization error ``J(dt) - J(0)`` of each step,
-and, for the free variant, compares ``J(0)`` with the continuous optimum of the same
-file, an independent reference.
+and compares ``J(0)`` with the continuous optimum of the same file, an independent
+reference (for the constrained variant the continuous method holds the constraints at
+its quadrature nodes: docs/continuous.md, section 9).
 
     python experiments/sweep_dt.py [--workers N] [--out DIR]
 
@@ -57,8 +58,8 @@ def analyse(rows):
             c = cont[0]
             v["continuous"] = {"cost": c["cost"], "iterations": c["iterations"], "converged": c["converged"],
                                "optimizer_time_s": c["optimizer_time_s"],
-                               "note": "no constraints in continuous time" if variant == "constrained" else
-                               "the same problem"}
+                               "note": "the same constraints, at the quadrature nodes" if variant == "constrained"
+                               else "the same problem"}
             v["limit_minus_continuous"] = limit - c["cost"]
         out[variant] = v
     return out
