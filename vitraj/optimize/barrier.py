@@ -219,11 +219,7 @@ class Barrier:
 
     def terms(self, eta, lin, curvature=False) -> dict:
         """Gradients ``a (N, nx), b (N, nU)``, the Gauss-Newton Hessian blocks
-        ``Q, S, R`` (``eps dt beta'' / s^2 grad c grad c^T``, positive semidefinite;
-        primal-dual: ``dt nu (1 - x^2) / (s^2 x)`` for ``x < 1``, 0 beyond, exact when
-        ``nu x = eps``, docs/constraints.md eq. 3.2), ``regularization``: the blocks
-        ``(Q, S, R)`` the plain log barrier's curvature adds to them (positive
-        semidefinite, for a Newton model that is not positive definite) and,
+        ``Q, S, R`` (``eps dt beta'' / s^2 grad c grad c^T``, positive semidefinite) and,
         with ``curvature``, the weights of the constraints' own second derivatives
         (``eps dt beta' / s``) as ``Zf``, ``Zlam`` and explicit ``HXX, HXU, HUU``."""
         key = (id(eta), id(lin), self.epsilon, self.delta)
@@ -252,37 +248,22 @@ class Barrier:
         if pd:
             self._update_duals(eta, scaled)
         g1s = []
-        reg = [np.zeros_like(Q), np.zeros_like(S), np.zeros_like(R)]
         for i, (c, x) in enumerate(zip(self.constraints, scaled)):
             active = np.isfinite(x)
-            xs = np.where(active, x, 1.0)
-            _, d1, d2 = beta(xs, self.delta)
-            # the plain log barrier's curvature 1/x^2 (primal-dual: nu / (eps x)) ...
-            xp = np.where(xs > 0, xs, 1.0)  # (x <= 0 only with the approximate barrier, unused there)
-            plain = self.duals[i] / (self.epsilon * xp) if pd else 1.0 / xp ** 2
-            if pd:
-                # ... times (1 - x^2) is the relaxed barrier's b'' = 1/x^2 - 1 (0 for x >= 1)
-                d2 = np.where(xs < 1, plain * (1.0 - xs * xs), 0.0)
-            # what the plain log's curvature adds to it: positive semidefinite, the
-            # regularization of a Newton model that is not positive definite
-            d2_reg = np.where(active & (self.delta == 0.0), plain - d2, 0.0)
+            _, d1, d2 = beta(np.where(active, x, 1.0), self.delta)
             g1 = np.where(active, w * d1 / c.scale, 0.0)          # d B / d c
+            if pd:  # primal-dual: nu / c in place of eps / c^2
+                d2 = self.duals[i] / (self.epsilon * np.where(active, x, 1.0))
+            g2 = np.where(active, w * d2 / c.scale ** 2, 0.0)     # d2 B / d c2
             cX, cU = c.jacobians(eta, lin)
             a += (g1[:, None, :] @ cX)[:, 0]
             b += (g1[:, None, :] @ cU)[:, 0]
-            for blocks, curv in ((None, d2), (reg, d2_reg)):
-                g2 = np.where(active, w * curv / c.scale ** 2, 0.0)     # d2 B / d c2
-                gX, gU = np.swapaxes(cX * g2[:, :, None], 1, 2), np.swapaxes(cU * g2[:, :, None], 1, 2)
-                if blocks is None:
-                    Q += gX @ cX
-                    S += gX @ cU
-                    R += gU @ cU
-                else:
-                    blocks[0] += gX @ cX
-                    blocks[1] += gX @ cU
-                    blocks[2] += gU @ cU
+            gX, gU = np.swapaxes(cX * g2[:, :, None], 1, 2), np.swapaxes(cU * g2[:, :, None], 1, 2)
+            Q += gX @ cX
+            S += gX @ cU
+            R += gU @ cU
             g1s.append(g1)
-        return {"a": a, "b": b, "Q": Q, "S": S, "R": R, "_g1": g1s, "regularization": tuple(reg)}
+        return {"a": a, "b": b, "Q": Q, "S": S, "R": R, "_g1": g1s}
 
 
 @dataclass

@@ -5,12 +5,9 @@ linearization, time-varying DLQR projection gains and the discrete LQ descent pr
 Tangent space: ``z_{k+1} = A_k z_k + B_k v_k``, ``z_0 = 0``. Descent models
 (docs/algorithms.md §4): steepest ``Q = R = I``; quasi-Newton: the cost Hessians; Newton:
 ``Q_k = l_XX + z_{k+1}.f_XX``, ``S_k = z_{k+1}.f_XU``, ``R_k = l_UU + z_{k+1}.f_UU`` with
-the closed-loop adjoint ``z`` of :meth:`DiscreteProblem.adjoint`, with the barrier's
-exact curvature in the continuation's final stage (its regularization before it:
-docs/constraints.md §3). When that model is not
+the closed-loop adjoint ``z`` of :meth:`DiscreteProblem.adjoint`. When that model is not
 positive definite on the tangent space (a ``Gamma_k`` of the LQ problem is not), the
-barrier's regularization is added, then the dynamics' curvature ``z.f`` is scaled
-by ``theta = 1/2, 1/4, ...`` down to
+dynamics' curvature terms ``z.f`` are scaled by ``theta = 1/2, 1/4, ...`` down to
 ``newton_min_theta`` (recorded as a fallback note); below that,
 :class:`~vitraj.control.NotPositiveDefiniteError` makes the loop fall back to
 quasi-Newton. With the cost's ½
@@ -114,16 +111,12 @@ class DiscreteProblem:
             a, b = a + t["a"], b + t["b"]
         return a, b, rN
 
-    def _hessians(self, eta, lin, regularized=True):
-        """The cost's Hessian blocks (the barrier's exact ones, with ``regularized`` plus
-        its positive semidefinite regularization, :meth:`Barrier.terms`)."""
+    def _hessians(self, eta, lin):
         Q, S, R, P = self.cost_fn.hessians(eta.X, eta.U)
         if self.barrier is not None:
             t = self.barrier.terms(eta, lin)
-            Q, S, R = Q + t["Q"], (t["S"] if S is None else S + t["S"]), R + t["R"]
-            if regularized:
-                rQ, rS, rR = t["regularization"]
-                Q, S, R = Q + rQ, S + rS, R + rR
+            Q, R = Q + t["Q"], R + t["R"]
+            S = t["S"] if S is None else S + t["S"]
         return Q, S, R, P
 
     def linearize(self, eta):
@@ -162,16 +155,11 @@ class DiscreteProblem:
             fUU = fUU + extra.get("HUU", 0.0)
             fXX = 0.5 * (fXX + np.swapaxes(fXX, 1, 2))
             fUU = 0.5 * (fUU + np.swapaxes(fUU, 1, 2))
+            cQ, cS, cR, cP = self._hessians(eta, lin)
             # Exact Newton (theta = 1) when its model is positive definite on the tangent
-            # space; otherwise the barrier's regularization is added and the dynamics'
-            # curvature is scaled by theta = 1, 1/2, 1/4, ... (between Newton and
-            # quasi-Newton), the largest that is; recorded.
+            # space; otherwise the dynamics' curvature is scaled by theta = 1/2, 1/4, ...
+            # (between Newton and quasi-Newton), the largest that is; recorded.
             theta, first_error = 1.0, None
-            # the exact model in the continuation's final stage (where Newton's local
-            # convergence counts), the regularized one before it
-            cont = self.continuation
-            regularized = self.barrier is not None and cont is not None and not cont.final
-            cQ, cS, cR, cP = self._hessians(eta, lin, regularized=regularized)
             while True:
                 try:  # the curvature scaled inside the recursion, never summed as arrays
                     sol = riccati(A, B, cQ, cR, cP, S=cS, a=a, b=b, r_N=rN, curvature=(fXX, fXU, fUU),
@@ -179,18 +167,12 @@ class DiscreteProblem:
                     break
                 except NotPositiveDefiniteError as exc:
                     first_error = first_error or exc
-                    if not regularized and self.barrier is not None:
-                        regularized = True
-                        cQ, cS, cR, cP = self._hessians(eta, lin)
-                        continue
                     theta *= 0.5
                     if theta < self.newton_min_theta:
                         raise first_error from None
             self.newton_theta = theta
-            self.newton_regularized = regularized
-            if first_error is not None:
-                self.notes.append(f"newton: {first_error}; " + ("barrier curvature regularized; " if regularized else "")
-                                  + f"dynamics curvature scaled by {theta:g}")
+            if theta < 1.0:
+                self.notes.append(f"newton: {first_error}; dynamics curvature scaled by {theta:g}")
             dX, dU = sol["dX"], sol["dU"]
             dgz = float(np.einsum("ni,ni->", a, dX[:-1]) + np.einsum("ni,ni->", b, dU) + rN @ dX[-1])
             return (dX, dU), dgz
