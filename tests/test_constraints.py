@@ -194,17 +194,23 @@ def test_joint_limits_from_a_model_file(tmp_path):
 
 
 # ---------------------------------------------------------------- the barrier term
-def test_barrier_gradient_and_hessian_match_finite_differences():
+@pytest.mark.parametrize("primal_dual", [False, True])
+def test_barrier_gradient_and_hessian_match_finite_differences(primal_dual):
     """B's stage gradient and its full (Newton) Hessian against differences through the
-    VI step, with the tension row near its bound and the exact barrier."""
+    VI step, with the tension row near its bound and the exact barrier. Primal-dual: on
+    the first use the duals are ``eps / x`` (complementarity holds), where the model must
+    be the exact Hessian too, also on rows farther than their scale from the bound
+    (``x >= 1``, where ``b'' = 0``) and near it (``b'' = 1/x^2 - 1``, eq. 2.1)."""
     arm, sysd, eta = _arm()
     T = TensionLimit(sysd).tensions(eta)[1:, 0]
     con = TensionLimit(sysd, min_tension=float(T.min()) - 0.3)
-    joints = ConfigurationLimits(sysd, {"shoulder": (0.0, 1.2)})
-    barrier = Barrier([con, joints], sysd.dt, epsilon=3.0, delta=0.0)
-    barrier.primal_dual = False  # the exact Hessian of B, not the primal-dual model
+    joints = ConfigurationLimits(sysd, {"shoulder": (-0.3, 1.5)})
+    barrier = Barrier([con, joints], sysd.dt, epsilon=3.0, delta=0.0, primal_dual=primal_dual)
+    x = np.concatenate([xi[[5, 22]].ravel() for xi in barrier.scaled(eta)])
+    assert (x > 0).all() and (x < 1).any() and (x >= 1).any()  # feasible; both branches of b
     lin = sysd.linearize_full(eta)
-    t = barrier.terms(eta, lin, curvature=True)
+    t = barrier.terms(eta, lin, curvature=True, exact=True)
+    tQ, tS, tR = t["exact"]
     curv = t["curvature"]
     HXX, HXU, HUU = sysd.second_derivatives(lin, curv["Zf"], Zlam=curv["Zlam"])
     HXX, HXU = HXX + curv["HXX"], HXU + curv["HXU"]
@@ -229,9 +235,13 @@ def test_barrier_gradient_and_hessian_match_finite_differences():
         np.testing.assert_allclose(gX, t["a"][k], rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(gU, t["b"][k], rtol=1e-5, atol=1e-7)
         hX, hU = _stage_fd(sysd, eta, k, stage_gradient, eps=1e-5)
-        H = np.block([[t["Q"][k] + HXX[k], t["S"][k] + HXU[k]], [(t["S"][k] + HXU[k]).T, t["R"][k] + HUU[k]]])
+        H = np.block([[tQ[k] + HXX[k], tS[k] + HXU[k]], [(tS[k] + HXU[k]).T, tR[k] + HUU[k]]])
         fd = np.vstack([hX, hU])
+        assert np.isfinite(H).all() and np.isfinite(fd).all()
         np.testing.assert_allclose(0.5 * (fd + fd.T), 0.5 * (H + H.T), atol=2e-5 * max(1.0, np.abs(H).max()))
+    if primal_dual:  # the regularized blocks (the plain log's curvature) are not the Hessian
+        D = t["Q"] - tQ
+        assert np.linalg.eigvalsh(D).min() > -1e-12 * np.abs(D).max() and np.abs(D).max() > 1e-3 * np.abs(tQ).max()
 
 
 def test_barrier_value_mask_and_report():

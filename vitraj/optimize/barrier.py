@@ -217,11 +217,17 @@ class Barrier:
         """The smallest ``c / s`` over every constrained entry (``inf`` when none)."""
         return min((float(x.min()) for x in self.scaled(eta) if x.size), default=np.inf)
 
-    def terms(self, eta, lin, curvature=False) -> dict:
+    def terms(self, eta, lin, curvature=False, exact=False) -> dict:
         """Gradients ``a (N, nx), b (N, nU)``, the Gauss-Newton Hessian blocks
-        ``Q, S, R`` (``eps dt beta'' / s^2 grad c grad c^T``, positive semidefinite) and,
-        with ``curvature``, the weights of the constraints' own second derivatives
-        (``eps dt beta' / s``) as ``Zf``, ``Zlam`` and explicit ``HXX, HXU, HUU``."""
+        ``Q, S, R`` (``eps dt beta'' / s^2 grad c grad c^T``, positive semidefinite; with
+        the exact barrier the *regularized* primal-dual form ``dt nu / (s^2 x)``, the
+        plain log's curvature, docs/constraints.md §3), with ``exact`` also
+        ``exact = (Q, S, R)``, the blocks of the relaxed barrier's own primal-dual
+        curvature ``dt nu (1 - x^2) / (s^2 x)`` for ``x < 1`` and 0 beyond (eq. 3.2:
+        exact where ``nu x = eps``; the same blocks as ``Q, S, R`` without primal-dual
+        curvature or with ``delta > 0``), and, with ``curvature``, the weights of the
+        constraints' own second derivatives (``eps dt beta' / s``) as ``Zf``, ``Zlam``
+        and explicit ``HXX, HXU, HUU``."""
         key = (id(eta), id(lin), self.epsilon, self.delta)
         out = self._cache.get(key)
         if out is None:
@@ -233,7 +239,17 @@ class Barrier:
                 for name, block in c.curvature(eta, lin, g1).items():
                     curv[name] = block if curv[name] is None else curv[name] + block
             out["curvature"] = curv
+        if exact and "exact" not in out:
+            out["exact"] = self._exact_blocks(eta, lin, out) if out["_pd"] else (out["Q"], out["S"], out["R"])
         return out
+
+    @staticmethod
+    def _gauss_newton(cX, cU, g2, Q, S, R):
+        """Add ``sum_i g2_i grad c_i grad c_i^T`` (per stage) to the blocks ``Q, S, R``."""
+        gX, gU = np.swapaxes(cX * g2[:, :, None], 1, 2), np.swapaxes(cU * g2[:, :, None], 1, 2)
+        Q += gX @ cX
+        S += gX @ cU
+        R += gU @ cU
 
     def _first_terms(self, eta, lin) -> dict:
         """Gradients and Gauss-Newton blocks of :meth:`terms` (and each row's ``d B / d c``
@@ -247,23 +263,37 @@ class Barrier:
         pd = self.primal_dual and self.delta == 0.0
         if pd:
             self._update_duals(eta, scaled)
-        g1s = []
+        g1s, jacobians = [], []
         for i, (c, x) in enumerate(zip(self.constraints, scaled)):
             active = np.isfinite(x)
             _, d1, d2 = beta(np.where(active, x, 1.0), self.delta)
             g1 = np.where(active, w * d1 / c.scale, 0.0)          # d B / d c
-            if pd:  # primal-dual: nu / c in place of eps / c^2
+            if pd:  # primal-dual, regularized: nu / c in place of eps / c^2 (the plain log's)
                 d2 = self.duals[i] / (self.epsilon * np.where(active, x, 1.0))
             g2 = np.where(active, w * d2 / c.scale ** 2, 0.0)     # d2 B / d c2
             cX, cU = c.jacobians(eta, lin)
             a += (g1[:, None, :] @ cX)[:, 0]
             b += (g1[:, None, :] @ cU)[:, 0]
-            gX, gU = np.swapaxes(cX * g2[:, :, None], 1, 2), np.swapaxes(cU * g2[:, :, None], 1, 2)
-            Q += gX @ cX
-            S += gX @ cU
-            R += gU @ cU
+            self._gauss_newton(cX, cU, g2, Q, S, R)
             g1s.append(g1)
-        return {"a": a, "b": b, "Q": Q, "S": S, "R": R, "_g1": g1s}
+            jacobians.append((cX, cU))
+        return {"a": a, "b": b, "Q": Q, "S": S, "R": R, "_g1": g1s, "_pd": pd, "_scaled": scaled,
+                "_jacobians": jacobians}
+
+    def _exact_blocks(self, eta, lin, first):
+        """The Gauss-Newton blocks of eq. (3.2): the primal-dual curvature of the relaxed
+        barrier, ``nu / (eps x) (1 - x^2)`` for ``0 < x < 1``, 0 for ``x >= 1``."""
+        nx, N, nU = eta.X.shape[1], len(eta.U), eta.U.shape[1]
+        Q, S, R = np.zeros((N, nx, nx)), np.zeros((N, nx, nU)), np.zeros((N, nU, nU))
+        w = self.epsilon * self.dt
+        for i, (c, x, (cX, cU)) in enumerate(zip(self.constraints, first["_scaled"], first["_jacobians"])):
+            inside = np.isfinite(x) & (x < 1)
+            xs = np.where(inside, x, 0.5)
+            d2 = np.where(inside, self.duals[i] / (self.epsilon * xs) * (1.0 - xs * xs), 0.0)
+            if not d2.any():
+                continue
+            self._gauss_newton(cX, cU, w * d2 / c.scale ** 2, Q, S, R)
+        return Q, S, R
 
 
 @dataclass

@@ -5,9 +5,12 @@ linearization, time-varying DLQR projection gains and the discrete LQ descent pr
 Tangent space: ``z_{k+1} = A_k z_k + B_k v_k``, ``z_0 = 0``. Descent models
 (docs/algorithms.md §4): steepest ``Q = R = I``; quasi-Newton: the cost Hessians; Newton:
 ``Q_k = l_XX + z_{k+1}.f_XX``, ``S_k = z_{k+1}.f_XU``, ``R_k = l_UU + z_{k+1}.f_UU`` with
-the closed-loop adjoint ``z`` of :meth:`DiscreteProblem.adjoint`. When that model is not
-positive definite on the tangent space (a ``Gamma_k`` of the LQ problem is not), the
-dynamics' curvature terms ``z.f`` are scaled by ``theta = 1/2, 1/4, ...`` down to
+the closed-loop adjoint ``z`` of :meth:`DiscreteProblem.adjoint`; the barrier's Hessian
+is its regularized primal-dual form, except in the continuation's final stage, where
+it is the exact one while that model is positive definite (docs/constraints.md §3).
+When the model is not positive definite on the tangent space (a ``Gamma_k`` of the LQ
+problem is not), the dynamics' curvature terms ``z.f`` are scaled by
+``theta = 1/2, 1/4, ...`` down to
 ``newton_min_theta`` (recorded as a fallback note); below that,
 :class:`~vitraj.control.NotPositiveDefiniteError` makes the loop fall back to
 quasi-Newton. With the cost's ½
@@ -111,12 +114,15 @@ class DiscreteProblem:
             a, b = a + t["a"], b + t["b"]
         return a, b, rN
 
-    def _hessians(self, eta, lin):
+    def _hessians(self, eta, lin, exact=False):
+        """The cost's Hessian blocks plus the barrier's: its regularized primal-dual
+        blocks, or with ``exact`` those of its own curvature (docs/constraints.md §3)."""
         Q, S, R, P = self.cost_fn.hessians(eta.X, eta.U)
         if self.barrier is not None:
-            t = self.barrier.terms(eta, lin)
-            Q, R = Q + t["Q"], R + t["R"]
-            S = t["S"] if S is None else S + t["S"]
+            t = self.barrier.terms(eta, lin, exact=exact)
+            bQ, bS, bR = t["exact"] if exact else (t["Q"], t["S"], t["R"])
+            Q, R = Q + bQ, R + bR
+            S = bS if S is None else S + bS
         return Q, S, R, P
 
     def linearize(self, eta):
@@ -155,11 +161,16 @@ class DiscreteProblem:
             fUU = fUU + extra.get("HUU", 0.0)
             fXX = 0.5 * (fXX + np.swapaxes(fXX, 1, 2))
             fUU = 0.5 * (fUU + np.swapaxes(fUU, 1, 2))
-            cQ, cS, cR, cP = self._hessians(eta, lin)
+            # The barrier's exact curvature in the continuation's final stage, where
+            # Newton's local rate counts; its regularized form before it, and whenever the
+            # exact model is not positive definite (docs/constraints.md §3).
+            cont = self.continuation
+            exact = self.barrier is not None and cont is not None and cont.final and self.barrier.delta == 0.0
+            cQ, cS, cR, cP = self._hessians(eta, lin, exact=exact)
             # Exact Newton (theta = 1) when its model is positive definite on the tangent
             # space; otherwise the dynamics' curvature is scaled by theta = 1/2, 1/4, ...
             # (between Newton and quasi-Newton), the largest that is; recorded.
-            theta, first_error = 1.0, None
+            theta, first_error, regularized = 1.0, None, False
             while True:
                 try:  # the curvature scaled inside the recursion, never summed as arrays
                     sol = riccati(A, B, cQ, cR, cP, S=cS, a=a, b=b, r_N=rN, curvature=(fXX, fXU, fUU),
@@ -167,12 +178,17 @@ class DiscreteProblem:
                     break
                 except NotPositiveDefiniteError as exc:
                     first_error = first_error or exc
+                    if exact and not regularized:
+                        regularized = True
+                        cQ, cS, cR, cP = self._hessians(eta, lin)
+                        continue
                     theta *= 0.5
                     if theta < self.newton_min_theta:
                         raise first_error from None
             self.newton_theta = theta
-            if theta < 1.0:
-                self.notes.append(f"newton: {first_error}; dynamics curvature scaled by {theta:g}")
+            if first_error is not None:
+                self.notes.append(f"newton: {first_error}; " + ("barrier curvature regularized; " if regularized else "")
+                                  + f"dynamics curvature scaled by {theta:g}")
             dX, dU = sol["dX"], sol["dU"]
             dgz = float(np.einsum("ni,ni->", a, dX[:-1]) + np.einsum("ni,ni->", b, dU) + rN @ dX[-1])
             return (dX, dU), dgz
