@@ -23,7 +23,7 @@ from vitraj.optimize.continuous_constraints import (
     smoothed_mean,
 )
 from vitraj.optimize.continuous_cost import directional_derivative
-from vitraj.optimize.piecewise import Piecewise, gauss_legendre
+from vitraj.dynamics.piecewise import Piecewise, gauss_legendre
 from vitraj.playback.stand import load_stand
 
 

@@ -209,10 +209,10 @@ def test_singular_kkt_raises():
 
 @pytest.mark.parametrize("baumgarte", [None, (3.0, 2.0)])
 def test_compiled_right_hand_side_equals_numpy(model, baumgarte):
-    """The compiled f(x, u) of the ODE sweeps (vitraj/optimize/continuous_ode.c) against the
+    """The compiled f(x, u) of the ODE sweeps (vitraj/dynamics/continuous_ode.c) against the
     batched numpy KKT solve, on every model of this module (with force inputs, springs,
     several constraints, none)."""
-    from vitraj.optimize.continuous_ode import CompiledDynamics
+    from vitraj.dynamics.continuous_ode import CompiledDynamics
 
     dyn = ContinuousDynamics(model, baumgarte=baumgarte)
     cd = CompiledDynamics(dyn)
@@ -228,7 +228,7 @@ def test_compiled_right_hand_side_equals_numpy(model, baumgarte):
 
 
 def test_compiled_right_hand_side_detects_the_singular_kkt_matrix():
-    from vitraj.optimize.continuous_ode import SINGULAR, CompiledDynamics, SweepError
+    from vitraj.dynamics.continuous_ode import SINGULAR, CompiledDynamics, SweepError
 
     arm = builders.string_arm()
     cd = CompiledDynamics(ContinuousDynamics(arm))

@@ -244,8 +244,8 @@ def test_solve_clq_constant_data_and_defaults():
 
 from scipy.integrate import solve_ivp as _ivp  # noqa: E402
 
-from vitraj.optimize import continuous_ode  # noqa: E402
-from vitraj.optimize.piecewise import Piecewise  # noqa: E402
+from vitraj.dynamics import continuous_ode  # noqa: E402
+from vitraj.dynamics.piecewise import Piecewise  # noqa: E402
 
 _TK = np.linspace(T0, TF, 201)
 

@@ -46,8 +46,8 @@ C¹ cubic Hermite interpolant of the knot values with the exact slopes
 ``xdot_k = f(x_k, u_k)``; the input is the cubic Hermite interpolant of its knot values
 and exact knot slopes (a projection's input is only C¹ across knots).
 Linearizations, gains, weights and the LQ sweeps' solutions are piecewise cubics on the
-same knots (:mod:`vitraj.optimize.piecewise`). The ODEs (projection, backward Riccati /
-costate sweep, forward LQ sweep) are integrated by :mod:`vitraj.optimize.continuous_ode`:
+same knots (:mod:`vitraj.dynamics.piecewise`). The ODEs (projection, backward Riccati /
+costate sweep, forward LQ sweep) are integrated by :mod:`vitraj.dynamics.continuous_ode`:
 compiled right-hand sides, an error-controlled Dormand-Prince 5(4) pair whose steps land
 on every knot. Each sweep's solution at the knots, with its slopes, is its dense output,
 shared by everything that needs it within the iteration (the forward sweep and the gains
@@ -93,11 +93,11 @@ from scipy.interpolate import CubicSpline
 from ..control import NotPositiveDefiniteError
 from ..dynamics.continuous import ContinuousDynamics, KKTSingularError
 from ..dynamics.vi import ConvergenceError
-from . import continuous_ode as ode
+from ..dynamics import continuous_ode as ode
 from .barrier import Continuation
 from .continuous_constraints import ContinuousBarrier
 from .continuous_cost import ContinuousCost, ContinuousTrackingCost, _mat, directional_derivative
-from .piecewise import Piecewise, gauss_legendre
+from ..dynamics.piecewise import Piecewise, gauss_legendre
 from .pronto import NotDescentError, OptimizationResult, OptimizationWarning, ProjectionFailure, Schedule, optimize
 
 __all__ = [
@@ -352,7 +352,7 @@ def simulate(dyn: ContinuousDynamics, x0, knots, u, rtol=1e-9, atol=1e-11, metho
         Integration tolerances.
     method : str, optional
         None (default): the compiled knot-aligned integrator of
-        :mod:`~vitraj.optimize.continuous_ode` (callables ``u`` always use
+        :mod:`~vitraj.dynamics.continuous_ode` (callables ``u`` always use
         :func:`scipy.integrate.solve_ivp`, DOP853); a :func:`~scipy.integrate.solve_ivp`
         method name forces that integrator (e.g. for an independent replay).
     """
@@ -571,7 +571,7 @@ class ContinuousProblem:
         return 1e8 * max(1.0, np.abs(P_T).max(), np.abs(knot_values(Q)).max(), 1.0 / max(Rmin, 1e-12))
 
     def _run(self, what, sweep, *args, **kw):
-        """Run a sweep of :mod:`~vitraj.optimize.continuous_ode`, timed (``lq_time``) and
+        """Run a sweep of :mod:`~vitraj.dynamics.continuous_ode`, timed (``lq_time``) and
         counted; a failure becomes a LinAlgError naming ``what`` (the loop then tries a
         lower order)."""
         t0 = time.perf_counter()

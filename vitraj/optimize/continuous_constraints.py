@@ -47,7 +47,7 @@ from scipy.linalg import solveh_banded
 
 from .barrier import Barrier, beta
 from .constraints import DEFAULT_MIN_TENSION, LinearLimits, TensionLimit
-from .piecewise import Piecewise
+from ..dynamics.piecewise import Piecewise
 
 __all__ = ["ContinuousTensionLimit", "ContinuousLinearLimits", "ContinuousBarrier", "continuous_stand_limits",
            "continuous_configuration_limits", "continuous_constraints", "lobatto_nodes", "representer",

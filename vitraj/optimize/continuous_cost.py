@@ -12,7 +12,7 @@ A term is any object with
 
 * ``value(traj) -> float``;
 * ``gradients(traj) -> (a, b, r_T)``: ``a = l_x`` and ``b = l_u`` along ``traj`` as
-  :class:`~vitraj.optimize.piecewise.Piecewise` on ``traj.t`` (``nx`` and ``nuc``
+  :class:`~vitraj.dynamics.piecewise.Piecewise` on ``traj.t`` (``nx`` and ``nuc``
   values), ``r_T = m_x`` (nx,);
 * ``hessians(traj) -> (Q, S, R, P_T)``: ``l_xx``, ``l_xu`` (or None), ``l_uu``, ``m_xx``,
   each a constant array or a Piecewise on ``traj.t`` (flattened row-major).
@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .piecewise import Piecewise, gauss_legendre
+from ..dynamics.piecewise import Piecewise, gauss_legendre
 
 __all__ = ["ContinuousTrackingCost", "ContinuousCost", "on_knots", "directional_derivative"]
 

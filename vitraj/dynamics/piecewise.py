@@ -1,10 +1,10 @@
 """Piecewise cubics on a grid of knots: the representation of every continuous-time
-quantity of the continuous optimizer (trajectories, linearizations, gains, Riccati and
-LQ solutions, cost gradients and weights; see docs/continuous.md, section 1).
+quantity (simulated trajectories, and in the continuous optimizer linearizations, gains,
+Riccati and LQ solutions, cost gradients and weights; see docs/continuous.md, section 1).
 
 A piecewise cubic with breakpoints ``t_0 < ... < t_n`` stores, for every interval
 ``[t_i, t_{i+1}]``, the coefficients of ``((c0 s + c1) s + c2) s + c3`` in the local time
-``s = t - t_i``; the compiled ODE sweeps (:mod:`vitraj.optimize.continuous_ode`) read
+``s = t - t_i``; the compiled ODE sweeps (:mod:`vitraj.dynamics.continuous_ode`) read
 these arrays as they are.
 """
 

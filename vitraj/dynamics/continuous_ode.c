@@ -1,4 +1,5 @@
-/* The ODE sweeps of continuous PRONTO (hand-written runtime of vitraj.optimize.continuous_ode).
+/* The knot-aligned ODE sweeps of the continuous time base (hand-written runtime of
+ * vitraj.dynamics.continuous_ode): simulation / projection, Riccati, LQ and tangent sweeps.
  *
  * Maths and conventions: docs/continuous.md. Every ODE is integrated by an embedded
  * Dormand-Prince 5(4) pair with error control, knot by knot: the steps land on every knot

@@ -1,5 +1,9 @@
-"""The three ODE sweeps of continuous PRONTO, compiled: the projection, the backward
-Riccati / costate sweep and the forward LQ sweep (docs/continuous.md, sections 2-4).
+"""Knot-aligned ODE integration of the continuous-time layer, compiled: the closed-loop
+projection / open-loop simulation of ``xdot = f(x, u)``, the backward Riccati / costate
+sweep and the forward LQ and tangent sweeps (docs/continuous.md, sections 2-4). One
+concept: integrating ODEs whose data are piecewise cubics on a grid of knots. The
+simulation (:mod:`vitraj.dynamics.continuous_sim`) and the continuous optimizer
+(:mod:`vitraj.optimize.continuous`) call it; it knows nothing of either.
 
 Each sweep integrates its ODE knot by knot with an embedded Dormand-Prince 5(4) pair
 under error control (relative and absolute tolerances ``rtol``, ``atol``, per component,
@@ -12,7 +16,7 @@ with the numpy kernel backend, the same sweeps run through
 :func:`scipy.integrate.solve_ivp` (DOP853) with Python right-hand sides: the same
 equations, slower, without the error report.
 
-All data are :class:`~vitraj.optimize.piecewise.Piecewise` on the knots ``t``. Matrices
+All data are :class:`~vitraj.dynamics.piecewise.Piecewise` on the knots ``t``. Matrices
 are flattened row-major. Failures raise :class:`SweepError` with the code and the time.
 """
 
@@ -28,6 +32,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import cho_factor, cho_solve
 
 from .. import native
+from .continuous import KKTSingularError
 from .piecewise import Piecewise
 
 __all__ = ["SweepError", "SweepInfo", "compiled", "project", "backward", "forward", "tangent", "lq_input",
@@ -198,8 +203,6 @@ def solve_knots(fun, t, y0, rtol, atol, what, max_fev=10_000_000, method="DOP853
     :class:`~vitraj.dynamics.continuous.KKTSingularError` becomes one. ``escape(y) > 0``
     while the solution is bounded: where it crosses zero the sweep stops with ``ESCAPE``.
     Returns ``(Y, SweepInfo)``."""
-    from ..dynamics.continuous import KKTSingularError
-
     count, last = [0], [float(t[0])]
 
     def counted(s, y):
