@@ -49,8 +49,8 @@ sys.path.insert(0, str(HERE))
 
 from discrete_vs_continuous import continuous_setup  # noqa: E402
 
-from vitraj.model.files import load_model  # noqa: E402
 from vitraj.dynamics import continuous_ode as ode  # noqa: E402
+from vitraj.model.files import load_model  # noqa: E402
 from vitraj.optimize.pronto import OptimizationWarning  # noqa: E402
 
 TARGETS_S = {"feasible": 3.0, "waving": 30.0, "default": 10.0, "constrained": None}

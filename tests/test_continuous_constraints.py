@@ -8,6 +8,7 @@ import pytest
 
 from tests import builders
 from vitraj.dynamics.continuous import ContinuousDynamics
+from vitraj.dynamics.piecewise import Piecewise, gauss_legendre
 from vitraj.dynamics.strings import continuous_string_tensions
 from vitraj.model.files import models_dir
 from vitraj.optimize.continuous import ContinuousTrajectory, simulate
@@ -23,7 +24,6 @@ from vitraj.optimize.continuous_constraints import (
     smoothed_mean,
 )
 from vitraj.optimize.continuous_cost import directional_derivative
-from vitraj.dynamics.piecewise import Piecewise, gauss_legendre
 from vitraj.playback.stand import load_stand
 
 

@@ -187,8 +187,8 @@ from scipy.integrate import solve_ivp  # noqa: E402
 from scipy.linalg import eigh  # noqa: E402
 
 from vitraj.dynamics import continuous_ode  # noqa: E402
-from vitraj.optimize.continuous import ContinuousCost, Curve  # noqa: E402
 from vitraj.dynamics.piecewise import gauss_legendre  # noqa: E402
+from vitraj.optimize.continuous import ContinuousCost, Curve  # noqa: E402
 
 
 def _reduced_hessian(prob, eta, lin, weights):

@@ -45,9 +45,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import solveh_banded
 
+from ..dynamics.piecewise import Piecewise
 from .barrier import Barrier, beta
 from .constraints import DEFAULT_MIN_TENSION, LinearLimits, TensionLimit
-from ..dynamics.piecewise import Piecewise
 
 __all__ = ["ContinuousTensionLimit", "ContinuousLinearLimits", "ContinuousBarrier", "continuous_stand_limits",
            "continuous_configuration_limits", "continuous_constraints", "lobatto_nodes", "representer",
