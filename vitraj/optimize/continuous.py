@@ -1,7 +1,9 @@
 """The continuous time base for :func:`vitraj.optimize.pronto.optimize` (the seed paper's
-method): trajectories of ``xdot = f(x, u_c)`` (:mod:`vitraj.dynamics.continuous`),
-time-varying LQR projection gains, and the continuous LQ descent problems. The maths,
-with numbered equations, is docs/continuous.md.
+method): the projection of curves onto trajectories of ``xdot = f(x, u_c)``
+(:mod:`vitraj.dynamics.continuous`) by time-varying LQR gains, and the continuous LQ
+descent problems. The trajectories and their open-loop simulation are the dynamics
+layer's (:mod:`vitraj.dynamics.continuous_sim`). The maths, with numbered equations, is
+docs/continuous.md.
 
 Conventions (stated here once)
 ------------------------------
@@ -34,17 +36,22 @@ Conventions (stated here once)
   below that :class:`~vitraj.control.NotPositiveDefiniteError` makes the loop fall back
   to quasi-Newton.
 * Failures of the projection (singular KKT matrix when a string tears the arm straight,
-  step-size collapse, too many evaluations) raise :class:`ProjectionError`, a
-  :class:`~vitraj.dynamics.vi.ConvergenceError`, which the line search counts as a
-  rejected step.
+  step-size collapse, too many evaluations), and of the simulations the problem runs
+  (:meth:`ContinuousProblem.simulate`, :meth:`ContinuousProblem.initial_trajectory`),
+  raise :class:`ProjectionError`: a :class:`~vitraj.optimize.pronto.ProjectionFailure`,
+  which the line search counts as a rejected step, and a
+  :class:`~vitraj.dynamics.continuous_sim.SimulationError` (a
+  :class:`~vitraj.dynamics.vi.ConvergenceError`), which is what the module-level
+  :func:`~vitraj.dynamics.continuous_sim.simulate` raises.
 
 Representation and integration
 ------------------------------
-A trajectory is a continuous object stored on a fixed grid of *knots*
-``t_0 = 0 < ... < t_n = T`` (by default the desired trajectory's grid): the state is the
-C¹ cubic Hermite interpolant of the knot values with the exact slopes
-``xdot_k = f(x_k, u_k)``; the input is the cubic Hermite interpolant of its knot values
-and exact knot slopes (a projection's input is only C¹ across knots).
+A trajectory (:class:`~vitraj.dynamics.continuous_sim.ContinuousTrajectory`) is a
+continuous object stored on a fixed grid of *knots* ``t_0 = 0 < ... < t_n = T`` (by
+default the desired trajectory's grid): the state is the C¹ cubic Hermite interpolant of
+the knot values with the exact slopes ``xdot_k = f(x_k, u_k)``; the input is the cubic
+Hermite interpolant of its knot values and exact knot slopes (a projection's input is
+only C¹ across knots).
 Linearizations, gains, weights and the LQ sweeps' solutions are piecewise cubics on the
 same knots (:mod:`vitraj.dynamics.piecewise`). The ODEs (projection, backward Riccati /
 costate sweep, forward LQ sweep) are integrated by :mod:`vitraj.dynamics.continuous_ode`:
@@ -73,31 +80,36 @@ Hessians including the barrier's.
 
 Constraint drift
 ----------------
-The index-1 dynamics keep ``h = 0`` only up to integration error. The drift is
-controlled by Baumgarte stabilization in the dynamics (``ContinuousDynamics(model,
-baumgarte=(alpha, beta))``, recommended) and/or by projecting the stored knot states
-onto ``h = 0, Dh dq = 0`` (``project_knots=True``); it is measured before any
-projection and reported in ``trajectory.info["drift"]``.
+As in :mod:`vitraj.dynamics.continuous_sim`: Baumgarte stabilization in the dynamics
+(``ContinuousDynamics(model, baumgarte=(alpha, beta))``, recommended) and/or
+``ContinuousProblem(..., project_knots=True)``; reported in ``trajectory.info["drift"]``.
 """
 
 from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from ..control import NotPositiveDefiniteError
-from ..dynamics.continuous import ContinuousDynamics, KKTSingularError
-from ..dynamics.vi import ConvergenceError
 from ..dynamics import continuous_ode as ode
+from ..dynamics.continuous import ContinuousDynamics
+from ..dynamics.continuous_sim import (
+    ContinuousTrajectory,
+    SimulationError,
+    desired_states,
+    initial_trajectory,
+    simulate,
+    trajectory_from_knots,
+)
+from ..dynamics.piecewise import Piecewise, gauss_legendre
+from ..dynamics.vi import ConvergenceError
 from .barrier import Continuation
 from .continuous_constraints import ContinuousBarrier
 from .continuous_cost import ContinuousCost, ContinuousTrackingCost, _mat, directional_derivative
-from ..dynamics.piecewise import Piecewise, gauss_legendre
 from .pronto import NotDescentError, OptimizationResult, OptimizationWarning, ProjectionFailure, Schedule, optimize
 
 __all__ = [
@@ -106,98 +118,38 @@ __all__ = [
     "ContinuousTrackingCost",
     "ContinuousCost",
     "ContinuousProblem",
+    "Curve",
     "ProjectionError",
+    "SimulationError",
     "desired_states",
     "initial_trajectory",
     "simulate",
 ]
+# ContinuousTrajectory, SimulationError, simulate, desired_states and initial_trajectory
+# live in vitraj.dynamics.continuous_sim (the simulation is the dynamics layer's); they
+# are re-exported here so that the import paths of earlier releases keep working.
 
 
-class ProjectionError(ProjectionFailure, ConvergenceError):
+class ProjectionError(ProjectionFailure, SimulationError):
     """The projection's integration failed (singular KKT matrix, non-finite state,
     step size collapse, or too many evaluations): the curve left the projection's
-    domain. A :class:`~vitraj.dynamics.vi.ConvergenceError`, so the line search
-    treats it as a rejected step."""
+    domain. A :class:`~vitraj.optimize.pronto.ProjectionFailure`, so the line search
+    treats it as a rejected step, and a
+    :class:`~vitraj.dynamics.continuous_sim.SimulationError` (hence a
+    :class:`~vitraj.dynamics.vi.ConvergenceError`), with the time ``t`` (s) of the
+    failure."""
 
-    def __init__(self, t, reason):
-        RuntimeError.__init__(self, f"continuous projection failed at t = {t:.6g} s: {reason}")
-        self.step, self.residual, self.iterations, self.reason = -1, float("nan"), 0, reason
-        self.t = float(t)
+    what = "continuous projection"
+
+
+def _as_projection_error(exc: SimulationError) -> ProjectionError:
+    """A simulation's failure inside the optimizer, as the optimizer reports it."""
+    return exc if isinstance(exc, ProjectionError) else ProjectionError(exc.t, exc.reason)
 
 
 # --------------------------------------------------------------------------
 # trajectories and the objects of one iteration
 # --------------------------------------------------------------------------
-
-@dataclass
-class ContinuousTrajectory:
-    """An (admissible) continuous trajectory stored at knots (see module docstring).
-
-    Attributes
-    ----------
-    t : ndarray (n+1,)
-        Knot times (s).
-    x : ndarray (n+1, nx)
-        States at the knots.
-    xdot : ndarray (n+1, nx)
-        ``f(x, u)`` at the knots (the Hermite slopes).
-    u : ndarray (n+1, nuc)
-        Inputs at the knots.
-    lam : ndarray (n+1, nc)
-        Constraint multipliers at the knots.
-    info : dict
-        ``nfev``, ``drift`` (max ``|h|`` and ``|Dh dq|`` before any knot projection),
-        ``wall`` (s), ``integration`` (the sweep's report: evaluations, steps,
-        tolerances), ``cost`` (cached value), ``accuracy`` (when estimated).
-    udot : ndarray (n+1, nuc), optional
-        Slopes of the input at the knots: then ``u(t)`` is their cubic Hermite
-        interpolant (as the projection returns it: its input is smooth within each knot
-        interval but only C¹ across knots); None: the not-a-knot spline of ``u``.
-    """
-
-    t: np.ndarray
-    x: np.ndarray
-    xdot: np.ndarray
-    u: np.ndarray
-    lam: np.ndarray
-    info: dict = field(default_factory=dict)
-    udot: np.ndarray | None = None
-
-    def __post_init__(self):
-        self._xpp = self._upp = None
-        self._grad = None  # (cost key, gradients)
-        self._cache = {}  # what constraint terms computed for this trajectory
-
-    @property
-    def T(self) -> float:
-        return float(self.t[-1])
-
-    @property
-    def x_pp(self) -> Piecewise:
-        if self._xpp is None:
-            self._xpp = Piecewise.hermite(self.t, self.x, self.xdot)
-        return self._xpp
-
-    @property
-    def u_pp(self) -> Piecewise:
-        if self._upp is None:
-            self._upp = (Piecewise.spline(self.t, self.u) if self.udot is None
-                         else Piecewise.hermite(self.t, self.u, self.udot))
-        return self._upp
-
-    def x_at(self, t):
-        """State at time(s) ``t``."""
-        return self.x_pp(t)
-
-    def u_at(self, t):
-        """Input at time(s) ``t``."""
-        return self.u_pp(t)
-
-    def sample(self, times):
-        """``(x, u)`` sampled at ``times`` (e.g. a discrete optimizer's grid)."""
-        times = np.asarray(times, float)
-        return self.x_pp(times), self.u_pp(times)
-
 
 @dataclass
 class Curve:
@@ -312,129 +264,6 @@ class Direction:
 def _pw(W, t):
     """A weight as Piecewise on ``t`` (constants: constant pieces)."""
     return W if isinstance(W, Piecewise) else Piecewise.constant(t, W)
-
-
-# --------------------------------------------------------------------------
-# simulation helpers
-# --------------------------------------------------------------------------
-
-def _finish(dyn, t, X, U, info, wall, project_knots, Udot=None):
-    """The trajectory of knot states ``X`` and inputs ``U`` (``Udot``: input slopes, or a
-    callable ``(X, xdot) -> slopes``)."""
-    drift = dyn.max_constraint_violation(X)
-    if project_knots and dyn.nc:
-        X = dyn.project_state(X)
-    try:
-        # the compiled integrator has evaluated f at every knot (and tested its KKT matrix)
-        xdot, lam = dyn.solve(X, U, check=not info.compiled)
-    except KKTSingularError as exc:
-        raise ProjectionError(t[-1], str(exc)) from None
-    if callable(Udot):
-        Udot = Udot(X, xdot)
-    return ContinuousTrajectory(t, X, xdot, U, lam,
-                                info={"nfev": info.nfev, "drift": drift, "wall": wall,
-                                      "integration": info.as_dict()}, udot=Udot)
-
-
-def simulate(dyn: ContinuousDynamics, x0, knots, u, rtol=1e-9, atol=1e-11, method=None,
-             max_nfev=2_000_000, project_knots=False) -> ContinuousTrajectory:
-    """Open-loop simulation ``xdot = f(x, u(t))`` from ``x0``.
-
-    Parameters
-    ----------
-    dyn : ContinuousDynamics
-    x0 : array (nx,)
-    knots : array (n+1,)
-        Output knots.
-    u : array (n+1, nuc), array (nuc,) (constant), or callable ``t -> (nuc,)``
-        Inputs (knot values are interpolated by a cubic spline).
-    rtol, atol : float
-        Integration tolerances.
-    method : str, optional
-        None (default): the compiled knot-aligned integrator of
-        :mod:`~vitraj.dynamics.continuous_ode` (callables ``u`` always use
-        :func:`scipy.integrate.solve_ivp`, DOP853); a :func:`~scipy.integrate.solve_ivp`
-        method name forces that integrator (e.g. for an independent replay).
-    """
-    t0 = time.perf_counter()
-    knots = np.asarray(knots, dtype=float)
-    x0 = np.asarray(x0, float)
-    if not callable(u):
-        U = np.asarray(u, dtype=float)
-        if U.ndim == 1:
-            U = np.tile(U, (len(knots), 1))
-        U = U.reshape(len(knots), dyn.nuc)
-        pp = Piecewise.spline(knots, U)
-        if method is None:
-            zero = Piecewise.constant(knots, np.zeros(dyn.nuc * dyn.nx))
-            try:
-                X, info = ode.project(dyn, knots, Piecewise.constant(knots, x0), pp, zero, x0, rtol, atol,
-                                      max_nfev)
-            except ode.SweepError as exc:
-                raise ProjectionError(exc.t, f"simulation: {exc}") from None
-            return _finish(dyn, knots, X, U, info, time.perf_counter() - t0, project_knots,
-                           pp.derivative()(knots))
-        u_fn = pp.at
-    else:
-        u_fn = u
-        U = np.array([np.asarray(u_fn(tk), float) for tk in knots]).reshape(len(knots), dyn.nuc)
-    pf = dyn._point.f
-    try:
-        X, info = ode.solve_knots(lambda t, x: pf(x, u_fn(t))[0], knots, x0, rtol, atol, "simulation", max_nfev,
-                                  method or "DOP853")
-    except ode.SweepError as exc:
-        raise ProjectionError(exc.t, str(exc)) from None
-    return _finish(dyn, knots, X, U, info, time.perf_counter() - t0, project_knots)
-
-
-def desired_states(dyn: ContinuousDynamics, t, qd, dqd=None, ddqd=None, u=None):
-    """Desired states and inputs from desired configurations.
-
-    Parameters
-    ----------
-    dyn : ContinuousDynamics
-    t : array (n+1,)
-    qd : array (n+1, nq)
-    dqd, ddqd : array (n+1, nq), optional
-        Velocities and accelerations (default: derivatives of the cubic spline of
-        ``qd``, resp. of ``dqd``).
-    u : array (n+1, nu), optional
-        Desired force inputs (default 0).
-
-    Returns
-    -------
-    xd : (n+1, nx)
-        ``(qd, dqd)``.
-    xd_dot : (n+1, nx)
-        ``(dqd, ddqd)`` (slopes for a Hermite ``xd(t)``).
-    ud : (n+1, nuc)
-        ``(u, ddqd^K)``.
-    """
-    t = np.asarray(t, float)
-    qd = np.asarray(qd, float)
-    if dqd is None:
-        dqd = CubicSpline(t, qd, axis=0)(t, 1)
-    dqd = np.asarray(dqd, float)
-    if ddqd is None:
-        ddqd = CubicSpline(t, dqd, axis=0)(t, 1)
-    ddqd = np.asarray(ddqd, float)
-    u = np.zeros((len(t), dyn.nu)) if u is None else np.asarray(u, float).reshape(len(t), dyn.nu)
-    xd = np.concatenate([qd, dqd], axis=1)
-    xd_dot = np.concatenate([dqd, ddqd], axis=1)
-    ud = np.concatenate([u, ddqd[:, dyn.K]], axis=1)
-    return xd, xd_dot, ud
-
-
-def initial_trajectory(dyn: ContinuousDynamics, q0, knots, dq0=None, u=None, accel=None,
-                       **options) -> ContinuousTrajectory:
-    """The seed paper's initial trajectory: a consistent state from ``q0`` (and ``dq0``,
-    default 0; dynamic configurations projected onto the constraints), simulated with
-    constant inputs (force inputs ``u``, default 0; kinematic accelerations ``accel``,
-    default 0, i.e. the strings held still)."""
-    x0 = dyn.consistent_state(q0, dq0)
-    u = np.zeros(dyn.nu) if u is None else np.asarray(u, float)
-    accel = np.zeros(dyn.nk) if accel is None else np.asarray(accel, float)
-    return simulate(dyn, x0, knots, np.concatenate([u, accel]), **options)
 
 
 # --------------------------------------------------------------------------
@@ -905,7 +734,7 @@ class ContinuousProblem:
         try:
             X, info = ode.project(self.dyn, xi.t, alpha, mu, Kpp, xi.alpha[0], rtol, atol, cap)
         except ode.SweepError as exc:
-            raise ProjectionError(exc.t, str(exc)) from None
+            raise ProjectionError(exc.t, ode.CODES.get(exc.code, str(exc))) from None
         self._last_nfev = info.nfev
         self.stats["rhs_evaluations"] += info.nfev
         shape = (len(xi.t), self.dyn.nuc, self.dyn.nx)
@@ -917,7 +746,10 @@ class ContinuousProblem:
             return (mu_dot + np.einsum("nij,nj->ni", dKk, xi.alpha - Xf)
                     + np.einsum("nij,nj->ni", Kk, xi.alpha_dot - xdot))
 
-        return _finish(self.dyn, xi.t, X, U, info, 0.0, self.project_knots, input_slopes)
+        try:
+            return trajectory_from_knots(self.dyn, xi.t, X, U, info, 0.0, self.project_knots, input_slopes)
+        except SimulationError as exc:
+            raise _as_projection_error(exc) from None
 
     # -------------------------------------------------------------- accuracy
     def _refined(self, eta, gains):
@@ -1020,17 +852,26 @@ class ContinuousProblem:
 
     # -------------------------------------------------------------- helpers
     def simulate(self, x0, u, **options) -> ContinuousTrajectory:
-        """Open-loop simulation on this problem's knots (see :func:`simulate`)."""
+        """Open-loop simulation on this problem's knots (see
+        :func:`vitraj.dynamics.continuous_sim.simulate`); raises :class:`ProjectionError`
+        when it fails."""
         opts = dict(rtol=self.rtol, atol=self.atol, project_knots=self.project_knots)
         opts.update(options)
-        traj = simulate(self.dyn, x0, self.knots, u, **opts)
+        try:
+            traj = simulate(self.dyn, x0, self.knots, u, **opts)
+        except SimulationError as exc:
+            raise _as_projection_error(exc) from None
         self._last_nfev = max(self._last_nfev, traj.info["nfev"])
         return traj
 
     def initial_trajectory(self, q0, dq0=None, u=None, accel=None) -> ContinuousTrajectory:
-        """:func:`initial_trajectory` on this problem's knots and tolerances."""
-        traj = initial_trajectory(self.dyn, q0, self.knots, dq0, u, accel, rtol=self.rtol, atol=self.atol,
-                                  project_knots=self.project_knots)
+        """:func:`vitraj.dynamics.continuous_sim.initial_trajectory` on this problem's knots
+        and tolerances; raises :class:`ProjectionError` when its simulation fails."""
+        try:
+            traj = initial_trajectory(self.dyn, q0, self.knots, dq0, u, accel, rtol=self.rtol, atol=self.atol,
+                                      project_knots=self.project_knots)
+        except SimulationError as exc:
+            raise _as_projection_error(exc) from None
         self._last_nfev = max(self._last_nfev, traj.info["nfev"])
         return traj
 
