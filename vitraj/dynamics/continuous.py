@@ -1,8 +1,11 @@
 """Continuous mixed dynamic-kinematic dynamics ``xdot = f(x, u_c)`` with holonomic
 constraints (docs/algorithms.md, eq. 1.2), and its exact first and second derivatives.
 
-Layout and conventions (used by :mod:`vitraj.optimize.continuous`)
--------------------------------------------------------------------
+Layout and conventions
+----------------------
+Used by :mod:`vitraj.dynamics.continuous_sim` (the simulation) and
+:mod:`vitraj.optimize.continuous` (the optimizer).
+
 * State ``x = (q, dq)`` over *all* configurations (``nq`` each, in
   ``model.config_names`` order): ``nx = 2 nq``. Units: those of the configurations
   (m, rad) and per second.
