@@ -62,12 +62,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from vitraj.dynamics.continuous import ContinuousDynamics  # noqa: E402
+from vitraj.dynamics.continuous_sim import ContinuousTrajectory, simulate  # noqa: E402
+from vitraj.dynamics.continuous_sim import desired_states as c_desired  # noqa: E402
 from vitraj.dynamics.discrete import DiscreteSystem  # noqa: E402
 from vitraj.dynamics.vi import MidpointVI  # noqa: E402
 from vitraj.model.files import load_model  # noqa: E402
 from vitraj.optimize.constraints import TensionLimit, stand_limits  # noqa: E402
-from vitraj.optimize.continuous import ContinuousProblem, ContinuousTrackingCost, ContinuousTrajectory, simulate  # noqa: E402
-from vitraj.optimize.continuous import desired_states as c_desired
+from vitraj.optimize.continuous import ContinuousProblem, ContinuousTrackingCost  # noqa: E402
 from vitraj.optimize.continuous_constraints import ContinuousTensionLimit, continuous_stand_limits  # noqa: E402
 from vitraj.optimize.cost import TrackingCost, kinematic_acceleration_weights  # noqa: E402
 from vitraj.optimize.discrete import DiscreteProblem  # noqa: E402

@@ -8,10 +8,10 @@ import pytest
 
 from tests import builders
 from vitraj.dynamics.continuous import ContinuousDynamics
+from vitraj.dynamics.continuous_sim import ContinuousTrajectory, simulate
 from vitraj.dynamics.piecewise import Piecewise, gauss_legendre
 from vitraj.dynamics.strings import continuous_string_tensions
 from vitraj.model.files import models_dir
-from vitraj.optimize.continuous import ContinuousTrajectory, simulate
 from vitraj.optimize.continuous_constraints import (
     ContinuousBarrier,
     ContinuousTensionLimit,

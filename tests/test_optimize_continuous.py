@@ -7,18 +7,16 @@ import pytest
 from tests import builders
 from vitraj.control import clqr
 from vitraj.dynamics.continuous import ContinuousDynamics
+from vitraj.dynamics.continuous_sim import ContinuousTrajectory, desired_states, simulate
+from vitraj.dynamics.piecewise import Piecewise
 from vitraj.dynamics.vi import ConvergenceError
 from vitraj.model.model import ModelBuilder
 from vitraj.optimize.continuous import (
     ContinuousProblem,
     ContinuousTrackingCost,
-    ContinuousTrajectory,
     Direction,
     Gains,
-    Piecewise,
     ProjectionError,
-    desired_states,
-    simulate,
 )
 
 # the double integrator: R = 0.04, Q = diag(1, 0), infinite-horizon terminal weight

@@ -336,8 +336,8 @@ def continuous_tracking_problem(model, desired, weights=None, integration_rtol=1
     its tracking cost and the initial trajectory (the seed paper's: the dynamics
     simulated from the first desired pose with the desired inputs)."""
     from .dynamics.continuous import ContinuousDynamics
+    from .dynamics.continuous_sim import desired_states as c_desired
     from .optimize.continuous import ContinuousProblem, ContinuousTrackingCost
-    from .optimize.continuous import desired_states as c_desired
     from .optimize.continuous_constraints import continuous_constraints
 
     weights = Weights() if weights is None else weights
