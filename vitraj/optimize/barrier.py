@@ -43,7 +43,7 @@ import numpy as np
 
 from .pronto import OptimizationWarning, optimize
 
-__all__ = ["beta", "Barrier", "BarrierStage", "Continuation", "solve_with_barrier"]
+__all__ = ["beta", "Barrier", "BarrierStage", "Continuation", "conclude", "solve_with_barrier"]
 
 
 def _relaxed_log(x):
@@ -453,9 +453,16 @@ def solve_with_barrier(problem, eta0, epsilon=(100.0, 0.01), shrink=0.1, delta0=
         problem.continuation = None
     eta = result.trajectory
     cont.finish(eta, result.cost, result.iterations)
-    barrier = problem.barrier
-    feasible = barrier.min_scaled(eta) > 0
-    result.stages, result.feasible = cont.stages, feasible
+    result.stages = cont.stages
+    return conclude(result, cont, problem.barrier.min_scaled(eta) > 0)
+
+
+def conclude(result, cont, feasible, stacklevel=2):
+    """Say how a barrier run ended: ``result.feasible``; ``converged`` only if the final
+    stage converged with every constraint holding, else the message says why; warns
+    (:class:`~vitraj.optimize.pronto.OptimizationWarning`) when it did not converge,
+    ``stacklevel`` counted from the caller of ``conclude``. Returns ``result``."""
+    result.feasible = bool(feasible)
     if not feasible:
         result.converged = False
         result.message = "constraints violated: " + _worst_text(cont.stages[-1].worst) + f" ({result.message})"
@@ -463,5 +470,6 @@ def solve_with_barrier(problem, eta0, epsilon=(100.0, 0.01), shrink=0.1, delta0=
         result.converged = False
         result.message = "stopped before the final barrier stage"
     if not result.converged:
-        warnings.warn(f"optimization did not converge: {result.message}", OptimizationWarning, stacklevel=2)
+        warnings.warn(f"optimization did not converge: {result.message}", OptimizationWarning,
+                      stacklevel=stacklevel + 1)
     return result

@@ -107,7 +107,7 @@ from ..dynamics.continuous_sim import (
 )
 from ..dynamics.piecewise import Piecewise, gauss_legendre
 from ..dynamics.vi import ConvergenceError
-from .barrier import Continuation
+from .barrier import Continuation, conclude
 from .continuous_constraints import ContinuousBarrier
 from .continuous_cost import ContinuousCost, ContinuousTrackingCost, _mat, directional_derivative
 from .pronto import NotDescentError, OptimizationResult, OptimizationWarning, ProjectionFailure, Schedule, optimize
@@ -936,19 +936,8 @@ class ContinuousProblem:
         eta = res.trajectory
         cont.finish(eta, self.cost(eta), res.iterations)
         res.stages = [st for c in self._continuations for st in c.stages]
-        res.feasible = self.barrier.feasible(eta)
         res.worst_sampled = self.barrier.worst_sampled(eta)
-        if not res.feasible:
-            bad = sorted(((v, k) for k, v in cont.stages[-1].worst.items() if v > 0), reverse=True)[:3]
-            res.converged = False
-            res.message = ("constraints violated: " + "; ".join(f"{k} by {v:.3g}" for v, k in bad)
-                           + f" ({res.message})")
-        elif res.converged and not cont.final:
-            res.converged = False
-            res.message = "stopped before the final barrier stage"
-        if not res.converged:
-            warnings.warn(f"optimization did not converge: {res.message}", OptimizationWarning, stacklevel=2)
-        return res
+        return conclude(res, cont, self.barrier.feasible(eta))
 
     #: a continuation restarted on refined knots (:meth:`refine`) starts at this multiple
     #: of the barrier weight it had reached, with the feasibility phase's ``delta``
