@@ -10,7 +10,8 @@
  * it).
  *
  * Linear algebra. vt_lu_factor / vt_lu_solve_many / vt_lu_solve_vec: LU with partial
- * pivoting of the small step Jacobians (row-major).
+ * pivoting of the small step Jacobians (row-major); vt_chol_factor / vt_chol_solve_rows:
+ * Cholesky factors of the small positive definite blocks of the Riccati recursions.
  *
  * Threads. vt_parallel(n, body, ctx, workers) runs body(ctx, lo, hi, worker) on
  * contiguous ranges of [0, n) in `workers` threads (POSIX threads; the calling thread is
@@ -122,6 +123,45 @@ static void vt_lu_solve_many(int n, const double *M, const int *piv, double *R, 
 static void vt_lu_solve_vec(int n, const double *M, const int *piv, double *b)
 {
     vt_lu_solve_many(n, M, piv, b, 1);
+}
+
+/* Cholesky L L' = M in place (n x n, row-major): L in the lower triangle, the upper one
+ * set to 0 (BLAS reads the full square); 0 if M is positive definite, -1 if not. */
+static int vt_chol_factor(int n, double *L)
+{
+    for (int j = 0; j < n; ++j) {
+        double d = L[j * n + j];
+        for (int k = 0; k < j; ++k) d -= L[j * n + k] * L[j * n + k];
+        if (!(d > 0.0)) return -1;
+        d = sqrt(d);
+        L[j * n + j] = d;
+        for (int i = j + 1; i < n; ++i) {
+            double s = L[i * n + j];
+            for (int k = 0; k < j; ++k) s -= L[i * n + k] * L[j * n + k];
+            L[i * n + j] = s / d;
+        }
+        for (int i = 0; i < j; ++i) L[i * n + j] = 0.0;
+    }
+    return 0;
+}
+
+/* Solve L L' x = r in place for ncol right-hand sides stored as the rows of X
+ * (ncol x n), with L from vt_chol_factor. */
+static void vt_chol_solve_rows(int n, const double *L, double *X, int ncol)
+{
+    for (int c = 0; c < ncol; ++c) {
+        double *x = X + (long)c * n;
+        for (int i = 0; i < n; ++i) {
+            double s = x[i];
+            for (int k = 0; k < i; ++k) s -= L[i * n + k] * x[k];
+            x[i] = s / L[i * n + i];
+        }
+        for (int i = n - 1; i >= 0; --i) {
+            double s = x[i];
+            for (int k = i + 1; k < n; ++k) s -= L[k * n + i] * x[k];
+            x[i] = s / L[i * n + i];
+        }
+    }
 }
 
 typedef void (*vt_body_t)(void *ctx, long lo, long hi, int worker);

@@ -30,38 +30,6 @@
 
 #include "native_runtime.h"
 
-static int chol(int n, double *L)  /* in place, row-major lower triangle; returns 0 if PD */
-{
-    for (int j = 0; j < n; ++j) {
-        double d = L[j * n + j];
-        for (int k = 0; k < j; ++k) d -= L[j * n + k] * L[j * n + k];
-        if (!(d > 0.0)) return -1;
-        d = sqrt(d);
-        L[j * n + j] = d;
-        for (int i = j + 1; i < n; ++i) {
-            double s = L[i * n + j];
-            for (int k = 0; k < j; ++k) s -= L[i * n + k] * L[j * n + k];
-            L[i * n + j] = s / d;
-        }
-        for (int i = 0; i < j; ++i) L[i * n + j] = 0.0;  /* BLAS reads the full square */
-    }
-    return 0;
-}
-
-static void chol_solve_vec(int n, const double *L, double *x)  /* x <- (L L')^{-1} x */
-{
-    for (int i = 0; i < n; ++i) {
-        double s = x[i];
-        for (int k = 0; k < i; ++k) s -= L[i * n + k] * x[k];
-        x[i] = s / L[i * n + i];
-    }
-    for (int i = n - 1; i >= 0; --i) {
-        double s = x[i];
-        for (int k = i + 1; k < n; ++k) s -= L[k * n + i] * x[k];
-        x[i] = s / L[i * n + i];
-    }
-}
-
 /* The structure of [A_k B_k] over all steps. */
 typedef struct {
     int nd, ns, nuu;   /* dense rows, integrator rows, used columns of A */
@@ -217,7 +185,7 @@ long vt_riccati(long N, int nx, int nu, const double *A, const double *B, const 
             if (SXk) for (int j = 0; j < nx; ++j) y[j] += theta * SXk[j * nu + i];
             for (int c = 0; c < nuu; ++c) y[st.ucol[c]] += W[(nuu + i) * ncol + c];
         }
-        if (chol(nu, G) != 0) { fail = k; break; }
+        if (vt_chol_factor(nu, G) != 0) { fail = k; break; }
         if (affine) {  /* g = b + B' r_{k+1}, before H is overwritten */
             const double *rn = r + (k + 1) * nx;
             for (int i = 0; i < nu; ++i) g[i] = b[k * nu + i];
@@ -263,7 +231,7 @@ long vt_riccati(long N, int nx, int nu, const double *A, const double *B, const 
             const double *rn = r + (k + 1) * nx;
             double *rk = r + k * nx, *Ck = C + k * nu;
             memcpy(Ck, g, sizeof(double) * nu);
-            chol_solve_vec(nu, G, Ck);
+            vt_chol_solve_rows(nu, G, Ck, 1);
             /* r_k = a_k + A' r_{k+1} - K' g */
             for (int i = 0; i < nx; ++i) rk[i] = a[k * nx + i];
             for (int c = 0; c < nuu; ++c) t[c] = 0.0;

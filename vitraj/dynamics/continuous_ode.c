@@ -13,9 +13,12 @@
  * positive definite; 4 escape (|P| beyond the bound: a conjugate point); 5 too many
  * evaluations; 6 step size collapse. info = {nfev, nsteps, nrejected, t_fail, code,
  * max_err} where max_err is the largest accepted error norm (<= 1). */
+#define _GNU_SOURCE  /* dladdr in native_runtime.h */
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+
+#include "native_runtime.h"
 
 enum { VC_OK = 0, VC_SINGULAR = 1, VC_NONFINITE = 2, VC_NOTPD = 3, VC_ESCAPE = 4, VC_MAXFEV = 5,
        VC_STEPSIZE = 6 };
@@ -244,7 +247,9 @@ void vc_dyn_free(void *p)
     free(d);
 }
 
-/* LU with partial pivoting, in place (m x m), then solve for b; 0 ok, 1 singular */
+/* LU with partial pivoting, in place (m x m), then solve for b; 0 ok, 1 singular. Not
+ * native_runtime.h's vt_lu_factor, which refuses only a zero pivot: this one also calls
+ * the KKT matrix singular when its smallest pivot is below 1e-12 of its largest. */
 static int lu_solve(int m, double *J, double *b, int *piv)
 {
     double pmax = 0.0, pmin = INFINITY;
@@ -383,42 +388,6 @@ typedef struct {
     double *wA, *wB, *wQ, *wS, *wR, *wa, *wb, *wK, *PBS, *X, *g, *L, *Ps;
 } lq_ctx;
 
-/* Cholesky (lower, in place, n x n); 0 if positive definite */
-static int chol(int n, double *L)
-{
-    for (int j = 0; j < n; ++j) {
-        double dd = L[j * n + j];
-        for (int k = 0; k < j; ++k) dd -= L[j * n + k] * L[j * n + k];
-        if (!(dd > 0.0)) return 1;
-        dd = sqrt(dd);
-        L[j * n + j] = dd;
-        for (int i = j + 1; i < n; ++i) {
-            double s = L[i * n + j];
-            for (int k = 0; k < j; ++k) s -= L[i * n + k] * L[j * n + k];
-            L[i * n + j] = s / dd;
-        }
-    }
-    return 0;
-}
-
-/* solve L L^T x = rhs for ncol right-hand sides stored as rows of X (ncol x n) */
-static void chol_solve_rows(int n, const double *L, double *X, int ncol)
-{
-    for (int c = 0; c < ncol; ++c) {
-        double *x = X + c * n;
-        for (int i = 0; i < n; ++i) {
-            double s = x[i];
-            for (int k = 0; k < i; ++k) s -= L[i * n + k] * x[k];
-            x[i] = s / L[i * n + i];
-        }
-        for (int i = n - 1; i >= 0; --i) {
-            double s = x[i];
-            for (int k = i + 1; k < n; ++k) s -= L[k * n + i] * x[k];
-            x[i] = s / L[i * n + i];
-        }
-    }
-}
-
 /* index of (i, j), i <= j, in the upper triangle of an n x n matrix packed by rows */
 static int pk(int n, int i, int j)
 {
@@ -495,10 +464,10 @@ static int lq_back_rhs(void *p, long i, double s, const double *y, double *dy)
             PBS[l * nu + k] = v;
         }
     memcpy(L, c->wR, sizeof(double) * nu * nu);
-    if (chol(nu, L)) return VC_NOTPD;
+    if (vt_chol_factor(nu, L)) return VC_NOTPD;
     /* K = R^-1 PBS' (nu x nx), kept transposed: KT = PBS R^-1 (nx x nu), KT[l][k] = K[k][l] */
     memcpy(KT, PBS, sizeof(double) * nx * nu);
-    chol_solve_rows(nu, L, KT, nx);
+    vt_chol_solve_rows(nu, L, KT, nx);
     for (int k = 0; k < nu; ++k) {
         double v = c->wb[k];
         for (int l = 0; l < nx; ++l) v += B[l * nu + k] * r[l];
@@ -506,7 +475,7 @@ static int lq_back_rhs(void *p, long i, double s, const double *y, double *dy)
     }
     double *Rg = g + nu;
     memcpy(Rg, g, sizeof(double) * nu);
-    chol_solve_rows(nu, L, Rg, 1);
+    vt_chol_solve_rows(nu, L, Rg, 1);
     /* -P' = sym(A'P + PA - PBS K + Q) */
     for (int i2 = 0; i2 < nx; ++i2)
         for (int j = i2; j < nx; ++j) {
@@ -632,8 +601,8 @@ static int fw_input(fw_ctx *c, long i, double s, const double *z, double *v)
         v[k] = val;
     }
     memcpy(q->L, q->wR, sizeof(double) * nu * nu);
-    if (chol(nu, q->L)) return VC_NOTPD;
-    chol_solve_rows(nu, q->L, v, 1);
+    if (vt_chol_factor(nu, q->L)) return VC_NOTPD;
+    vt_chol_solve_rows(nu, q->L, v, 1);
     for (int k = 0; k < nu; ++k) v[k] = -v[k];
     return VC_OK;
 }

@@ -74,14 +74,23 @@ class SweepInfo:
         return dict(self.__dict__)
 
 
+def _sources() -> dict:
+    return {_SRC.name: _SRC.read_bytes(), native.RUNTIME_HEADER.name: native.RUNTIME_HEADER.read_bytes()}
+
+
 def _tag() -> str:
-    return hashlib.sha256(_SRC.name.encode() + b"\0" + _SRC.read_bytes()).hexdigest()
+    h = hashlib.sha256()
+    for name, data in sorted(_sources().items()):
+        h.update(name.encode() + b"\0" + data)
+    return h.hexdigest()
 
 
 def _build(dest):
-    """Compile the sweeps into the empty cache directory ``dest``."""
-    (dest / _SRC.name).write_bytes(_SRC.read_bytes())
-    native.compile_library(dest, [_SRC.name], "contode.so")
+    """Compile the sweeps (and the runtime header they include) into the empty cache
+    directory ``dest``."""
+    for name, data in _sources().items():
+        (dest / name).write_bytes(data)
+    native.compile_library(dest, [_SRC.name], "contode.so", **native.RUNTIME_FLAGS)
     return {"source_sha256": _tag()}
 
 
