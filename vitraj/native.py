@@ -118,6 +118,33 @@ RUNTIME_HEADER = Path(__file__).with_name("native_runtime.h")
 RUNTIME_FLAGS = {"cflags": ("-O2", "-I."), "ldflags": ("-lpthread", "-ldl")}
 
 
+def runtime_library(source: Path, prefix: str, output: str, cflags=()):
+    """A hand-written C runtime that includes :data:`RUNTIME_HEADER`: compiled once into
+    the private kernel cache as the entry ``<prefix>-<hash>`` (hash of the source and the
+    header), then loaded through :func:`cached` (owner, mode and hash checked on every
+    load). ``cflags``: extra flags for the source. Returns the ``ctypes.CDLL``, or None
+    without a C compiler."""
+    if find_compiler() is None:
+        return None
+    sources = {source.name: source.read_bytes(), RUNTIME_HEADER.name: RUNTIME_HEADER.read_bytes()}
+    h = hashlib.sha256()
+    for name, data in sorted(sources.items()):
+        h.update(name.encode() + b"\0" + data)
+    digest = h.hexdigest()
+
+    def build(dest):
+        for name, data in sources.items():
+            (dest / name).write_bytes(data)
+        compile_library(dest, [source.name], output, file_cflags={source.name: tuple(cflags)}, **RUNTIME_FLAGS)
+        return {"source_sha256": digest}
+
+    def load(path, info):
+        return load_library(path / output, info["files"].get(output, ""))
+
+    return cached("kernels", f"{prefix}-{digest[:16]}", build, load,
+                  accept=lambda info: info.get("source_sha256", "")[:16] == digest[:16])[0]
+
+
 def threads() -> int:
     """Worker threads of the compiled runtimes: ``$VITRAJ_THREADS``, else the CPUs this
     process may run on."""

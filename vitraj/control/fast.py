@@ -11,7 +11,6 @@ Without a C compiler these functions fall back to the numpy implementations.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -23,41 +22,16 @@ _SRC = Path(__file__).with_name("lq_runtime.c")
 _LIB = None
 
 
-def _sources():
-    return {_SRC.name: _SRC.read_bytes(), native.RUNTIME_HEADER.name: native.RUNTIME_HEADER.read_bytes()}
-
-
-def _tag():
-    h = hashlib.sha256()
-    for name, data in sorted(_sources().items()):
-        h.update(name.encode() + b"\0" + data)
-    return h.hexdigest()
-
-
-def _build(dest):
-    """Compile the runtime into the empty cache directory ``dest``."""
-    for name, data in _sources().items():
-        (dest / name).write_bytes(data)
-    native.compile_library(dest, [_SRC.name], "lq.so", file_cflags={_SRC.name: ("-O3",)}, **native.RUNTIME_FLAGS)
-    return {"source_sha256": _tag()}
-
-
-def _load(path, info):
-    return native.load_library(path / "lq.so", info["files"].get("lq.so", ""))
-
-
 def _library():
     """The compiled runtime (built once into the private cache, checked and verified
-    on every load: :mod:`vitraj.native`), or None without a C compiler."""
+    on every load: :func:`vitraj.native.runtime_library`), or None without a C compiler."""
     global _LIB
     if _LIB is not None:
         return _LIB or None
-    if native.find_compiler() is None:
+    lib = native.runtime_library(_SRC, "lq", "lq.so", cflags=("-O3",))
+    if lib is None:
         _LIB = False
         return None
-    tag = _tag()[:16]
-    lib = native.cached("kernels", f"lq-{tag}", _build, _load,
-                        accept=lambda info: info.get("source_sha256", "")[:16] == tag)[0]
     native.setup_runtime(lib)
     dp, L, I = ctypes.POINTER(ctypes.c_double), ctypes.c_long, ctypes.c_int
     lib.vt_riccati.restype = L

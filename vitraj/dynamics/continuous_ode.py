@@ -23,7 +23,6 @@ are flattened row-major. Failures raise :class:`SweepError` with the code and th
 from __future__ import annotations
 
 import ctypes
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,42 +73,17 @@ class SweepInfo:
         return dict(self.__dict__)
 
 
-def _sources() -> dict:
-    return {_SRC.name: _SRC.read_bytes(), native.RUNTIME_HEADER.name: native.RUNTIME_HEADER.read_bytes()}
-
-
-def _tag() -> str:
-    h = hashlib.sha256()
-    for name, data in sorted(_sources().items()):
-        h.update(name.encode() + b"\0" + data)
-    return h.hexdigest()
-
-
-def _build(dest):
-    """Compile the sweeps (and the runtime header they include) into the empty cache
-    directory ``dest``."""
-    for name, data in _sources().items():
-        (dest / name).write_bytes(data)
-    native.compile_library(dest, [_SRC.name], "contode.so", **native.RUNTIME_FLAGS)
-    return {"source_sha256": _tag()}
-
-
-def _load(path, info):
-    return native.load_library(path / "contode.so", info["files"].get("contode.so", ""))
-
-
 def _library():
     """The compiled sweeps (built once into the private kernel cache, checked and
-    verified on every load: :mod:`vitraj.native`), or None without a C compiler."""
+    verified on every load: :func:`vitraj.native.runtime_library`), or None without a C
+    compiler."""
     global _LIB
     if _LIB is not None:
         return _LIB or None
-    if native.find_compiler() is None:
+    lib = native.runtime_library(_SRC, "contode", "contode.so")
+    if lib is None:
         _LIB = False
         return None
-    tag = _tag()[:16]
-    lib = native.cached("kernels", f"contode-{tag}", _build, _load,
-                        accept=lambda info: info.get("source_sha256", "")[:16] == tag)[0]
     dp, ip, L, I, D, vp = (ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int), ctypes.c_long,
                            ctypes.c_int, ctypes.c_double, ctypes.c_void_p)
     lib.vc_dyn_new.restype = vp
