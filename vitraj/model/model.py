@@ -302,11 +302,17 @@ class ModelBuilder:
 
     Examples
     --------
-    >>> b = ModelBuilder("pendulum", gravity=(0, -9.8, 0))
-    >>> b.add_frame("theta", "world", "rz", config="theta")
-    >>> b.add_frame("bob", "theta", "ty", value=-1.0)
-    >>> b.add_body("bob", "bob", mass=1.0)
-    >>> model = b.build()
+    A point mass of 1 kg on a 1 m rod (every call returns the builder):
+
+    >>> model = (ModelBuilder("pendulum", gravity=(0, -9.8, 0))
+    ...          .add_frame("theta", "world", "rz", config="theta")
+    ...          .add_frame("bob", "theta", "ty", value=-1.0)
+    ...          .add_body("bob", "bob", mass=1.0)
+    ...          .build())
+    >>> model.config_names
+    ['theta']
+    >>> model.mass_matrix([0.3])  # m l^2
+    array([[1.]])
     """
 
     def __init__(self, name: str, gravity=(0.0, 0.0, -9.81), source: str = "<builder>", stand=None):

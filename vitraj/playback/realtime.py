@@ -92,9 +92,10 @@ class RateLoop:
     Examples
     --------
     >>> loop = RateLoop(100.0)
-    >>> loop.start()
-    >>> for j in range(3):
-    ...     late = loop.wait(j)
+    >>> t0 = loop.start()              # the clock's time of tick 0, s
+    >>> late = [loop.wait(j) for j in range(3)]   # each tick's lateness, s
+    >>> all(x >= 0 for x in late)
+    True
     """
 
     def __init__(self, rate: float, max_consecutive: int = 5,
