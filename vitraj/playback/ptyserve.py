@@ -95,6 +95,15 @@ def serve(device, physics_rate: float, *, parent_pid: int | None = None, linger:
         except InterruptedError:
             continue
         now = time.monotonic()
+        # the physics first, so that a reply reports the state at the time it is read
+        # (after a scheduling stall of this process, not the state from before it)
+        if now >= next_phys:
+            n = min(int((now - next_phys) / dt) + 1, 50)
+            for _ in range(n):
+                device.step(dt, now)
+            next_phys += n * dt
+            if next_phys < now:
+                next_phys = now + dt
         if ready:
             try:
                 data = os.read(master, 4096)
@@ -125,13 +134,6 @@ def serve(device, physics_rate: float, *, parent_pid: int | None = None, linger:
             master, slave, name = open_pty()
             publish(link, name)
             device.emit("replugged", pty=name)
-        if now >= next_phys:
-            n = min(int((now - next_phys) / dt) + 1, 50)
-            for _ in range(n):
-                device.step(dt, now)
-            next_phys += n * dt
-            if next_phys < now:
-                next_phys = now + dt
         if now >= next_m:
             device.emit("m", **device.sample())
             next_m += 0.02
