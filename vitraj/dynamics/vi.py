@@ -33,15 +33,19 @@ STATUS = {0: "converged", 1: "maximum iterations reached", 2: "singular Jacobian
 class ConvergenceError(RuntimeError):
     """The integrator's Newton solve did not converge.
 
-    Attributes
+    Each parameter is kept as the attribute of the same name.
+
+    Parameters
     ----------
     step : int
-        Index of the failing step (0 = the step from ``q[0]`` to ``q[1]``).
+        Index of the failing step (0 = the step from ``q[0]`` to ``q[1]``; -1 for
+        :func:`project_configuration` and :func:`static_equilibrium`).
     residual : float
         Infinity norm of the residual at the last iterate.
     iterations : int
         Newton iterations performed.
     reason : str
+        What failed, e.g. ``"maximum iterations reached"`` or ``"singular Jacobian"``.
     """
 
     def __init__(self, step, residual, iterations, reason):
@@ -125,7 +129,34 @@ class MidpointVI:
     # ------------------------------------------------------------ one step
     def residual(self, q1, p1, u1, q2, lam):
         """Step residual ``(R1 over dynamic rows, h(q2))`` and its Jacobian with respect
-        to ``(q2[dynamic], lam)``."""
+        to ``(q2[dynamic], lam)``.
+
+        ``R1 = p1 + D1 L_d(q1, q2) + f-(q1, q2, u1) - Dh(q1)^T lam`` restricted to the
+        dynamic rows (module docstring; the sign of ``lam`` as in :class:`Trajectory`).
+
+        Parameters
+        ----------
+        q1 : array (nq,)
+            Configuration at the start of the step.
+        p1 : array (nd,)
+            Discrete momentum of the dynamic configurations at ``q1``.
+        u1 : array (nu,)
+            Force inputs of the step.
+        q2 : array (nq,)
+            Candidate next configuration (its kinematic entries are the step's ``rho1``).
+        lam : array (nc,)
+            Candidate constraint multipliers of the step.
+
+        Returns
+        -------
+        R : ndarray (nd + nc,)
+            ``R1`` then ``h(q2)``.
+        J : ndarray (nd + nc, nd + nc)
+            Jacobian of ``R`` with respect to ``(q2[dynamic], lam)``.
+        lg : dict
+            The Lagrangian kernel's values at the midpoint (``L``, ``Lq``, ``Ldq``,
+            ``Lqq``, ``Lqdq``, ``Ldqdq``).
+        """
         m, dt, D = self.model, self.dt, self.D
         qm, v = 0.5 * (q1 + q2), (q2 - q1) / dt
         lg = self.kernels.lag2(qm, v)
@@ -179,7 +210,36 @@ class MidpointVI:
             it += 1
 
     def step(self, q1, p1, u1=None, rho1=None, q2_guess=None, lam_guess=None):
-        """One step: returns ``(q2, p2, lam1)``. Raises :class:`ConvergenceError`."""
+        """One step from ``(q1, p1)``.
+
+        Parameters
+        ----------
+        q1 : array (nq,)
+            Configuration at the start of the step.
+        p1 : array (nd,)
+            Discrete momentum of the dynamic configurations.
+        u1 : array (nu,), optional
+            Force inputs; default zero.
+        rho1 : array (nk,), optional
+            Kinematic input, the next kinematic configuration ``q2[K]``; default: held
+            at ``q1[K]``.
+        q2_guess : array (nq,), optional
+            Newton's starting guess for ``q2``; default ``q1``.
+        lam_guess : array (nc,), optional
+            Newton's starting guess for the multipliers; default zero.
+
+        Returns
+        -------
+        q2 : ndarray (nq,)
+        p2 : ndarray (nd,)
+        lam1 : ndarray (nc,)
+            The step's constraint multipliers (sign as in :class:`Trajectory`).
+
+        Raises
+        ------
+        ConvergenceError
+            The Newton solve failed.
+        """
         q1 = np.asarray(q1, float)
         traj = self.simulate(q1, 1, rho=None if rho1 is None else np.atleast_2d(rho1),
                              u=None if u1 is None else np.atleast_2d(u1), p0=p1,
@@ -189,7 +249,21 @@ class MidpointVI:
     # ----------------------------------------------------------- simulate
     def initial_momentum(self, q0, dq0):
         """Discrete momentum ``p0 = -D1 L_d(q0, q0 + dt dq0) - f-`` consistent with a
-        first step that moves at velocity ``dq0`` (a second-order consistent start)."""
+        first step that moves at velocity ``dq0`` (a second-order consistent start).
+
+        ``f-`` holds the damping only (the force inputs are taken as zero).
+
+        Parameters
+        ----------
+        q0 : array (nq,)
+            Initial configuration.
+        dq0 : array (nq,)
+            Initial velocity (m/s or rad/s per configuration).
+
+        Returns
+        -------
+        ndarray (nd,)
+        """
         q0, dq0 = np.asarray(q0, float), np.asarray(dq0, float)
         q1 = q0 + self.dt * dq0
         lg = self.kernels.lag2(0.5 * (q0 + q1), dq0)
@@ -211,11 +285,22 @@ class MidpointVI:
         dq0 : array (nq,), optional
             Initial velocity (default zero), used for ``p0`` (unless given) and ``v0``.
         p0 : array (nd,), optional
-            Initial discrete momentum.
+            Initial discrete momentum; default :meth:`initial_momentum` of ``q0, dq0``.
+        q1_guess : array (nq,), optional
+            Newton's starting guess for ``q[1]`` (default ``q0 + dt dq0``); later steps
+            start from the linear extrapolation ``2 q[k] - q[k-1]``.
+        lam_guess : array (nc,), optional
+            Starting guess for the first step's multipliers (default zero); later steps
+            start from the previous step's.
 
         Returns
         -------
         Trajectory
+
+        Raises
+        ------
+        ConvergenceError
+            A step's Newton solve failed (``step`` names it).
         """
         m = self.model
         q0 = np.asarray(q0, dtype=float).reshape(m.nq)
@@ -254,25 +339,79 @@ class MidpointVI:
     # ------------------------------------------------------ starting poses
     def project(self, q, tol=1e-12, max_iter=50):
         """Closest configuration (least squares in the dynamic coordinates) that satisfies
-        ``h = 0`` with the kinematic variables held fixed (Gauss-Newton)."""
+        ``h = 0`` with the kinematic variables held fixed (Gauss-Newton;
+        :func:`project_configuration`).
+
+        Parameters
+        ----------
+        q : array (nq,)
+            The configuration to project.
+        tol : float
+            Tolerance on ``max |h|`` (constraint units).
+        max_iter : int
+            Gauss-Newton iteration limit.
+
+        Returns
+        -------
+        ndarray (nq,)
+
+        Raises
+        ------
+        ConvergenceError
+            No configuration within ``tol`` found (``step = -1``).
+        """
         return project_configuration(self.model, q, tol, max_iter)
 
     def equilibrium(self, q, tol=1e-10, max_iter=100):
         """Static equilibrium with the kinematic variables held fixed: solves
-        ``dL/dq[D] + Dh[:, D]^T lam = 0``, ``h = 0`` from the guess ``q``."""
+        ``dL/dq[D] + Dh[:, D]^T lam = 0``, ``h = 0`` from the guess ``q``
+        (:func:`static_equilibrium`).
+
+        Parameters
+        ----------
+        q : array (nq,)
+            The starting guess (projected onto the constraints first).
+        tol : float
+            Tolerance on the infinity norm of the residual.
+        max_iter : int
+            Newton iteration limit.
+
+        Returns
+        -------
+        q : ndarray (nq,)
+        lam : ndarray (nc,)
+            Multipliers of the static form, whose constraint force is ``+Dh^T lam``
+            (:class:`Trajectory` relates them to the VI's).
+
+        Raises
+        ------
+        ConvergenceError
+            No equilibrium found from this guess (``step = -1``).
+        """
         return static_equilibrium(self.model, q, tol, max_iter)
 
     # ----------------------------------------------------------- diagnostics
     def energy(self, traj):
         """Energy ``T + V`` at the midpoints of each step (the midpoint rule's natural
-        energy), shape (N,)."""
+        energy), shape (N,), in J.
+
+        Parameters
+        ----------
+        traj : Trajectory
+            A trajectory of this integrator (its step ``dt``).
+        """
         q = traj.q
         qm, v = 0.5 * (q[1:] + q[:-1]), np.diff(q, axis=0) / self.dt
         lg = self.kernels.lag2(qm, v)
         return np.einsum("ni,ni->n", lg["Ldq"], v) - lg["L"]
 
     def constraint_residual(self, traj):
-        """``max |h(q_k)|`` at every sample, shape (N+1,)."""
+        """``max |h(q_k)|`` at every sample, shape (N+1,).
+
+        Parameters
+        ----------
+        traj : Trajectory
+        """
         if self.model.nc == 0:
             return np.zeros(len(traj.q))
         return np.abs(self.kernels.con1(traj.q)["h"]).max(axis=1)
