@@ -42,6 +42,16 @@ class ModelError(ValueError):
     """A model (file or builder call) is malformed.
 
     The message names the source (file or ``"<builder>"``), the key and the reason.
+    Each parameter is kept as the attribute of the same name.
+
+    Parameters
+    ----------
+    reason : str
+        What is wrong, e.g. ``"must be non-negative, got -1.0"``.
+    key : str
+        The dotted key of the value (``"bodies.bob.mass"``), or ``""``.
+    source : str
+        The model file, or ``"<builder>"``.
     """
 
     def __init__(self, reason: str, key: str = "", source: str = "<builder>"):
@@ -91,12 +101,35 @@ class Model:
     methods (``mass_matrix``, ``lagrangian``, ``constraints(q)``) evaluate generated
     kernels, which are created on first use (see :attr:`kernels`).
 
-    Attributes
+    Each parameter is kept as the attribute of the same name (sequences as tuples;
+    ``gravity`` as an array). The element types are those of :mod:`vitraj.model.elements`.
+
+    Parameters
     ----------
     name : str
-    gravity : ndarray, shape (3,)
+    gravity : sequence of 3 float
         Uniform gravitational acceleration (m/s^2), e.g. ``(0, -9.8, 0)``.
-    frames, configs, bodies, dampings, force_inputs, springs, constraints : tuple
+    frames : sequence of Frame
+        The frame tree, parents before children.
+    configs : sequence of Config
+        The configuration variables; their order is the order of ``q`` (module
+        docstring).
+    bodies : sequence of Body
+    dampings : sequence of Damping
+    force_inputs : sequence of ForceInput
+        Their order is the order of the input vector ``u``.
+    config_springs : sequence of ConfigSpring
+    point_springs : sequence of PointSpring
+    constraints : sequence of DistanceConstraint, PlaneConstraint or PointConstraint
+        Their rows, in this order, make ``h(q)`` (:attr:`constraint_names`).
+    source : str
+        The model file, or ``"<builder>"``.
+    config_limits : dict, optional
+        Joint limits of dynamic configurations: name -> (lower, upper) [rad or m]
+        (for the optimizer's constraints; not part of the mechanics, so not hashed).
+    stand : str, optional
+        The stand this model is played on (a stand file path as the model file gives
+        it, relative to the model file); see :meth:`stand_path`.
     """
 
     def __init__(self, name, gravity, frames, configs, bodies, dampings, force_inputs,
@@ -104,11 +137,7 @@ class Model:
                  stand=None):
         self.name = name
         self.source = source
-        #: joint limits of dynamic configurations: name -> (lower, upper) [rad or m]
-        #: (for the optimizer's constraints; not part of the mechanics, so not hashed)
         self.config_limits = dict(config_limits or {})
-        #: the stand this model is played on (a stand file path as the model file gives
-        #: it, relative to the model file), or None; see :meth:`stand_path`
         self.stand = stand
         self._gravity = tuple(float(g) for g in gravity)
         self.frames = tuple(frames)
@@ -184,6 +213,22 @@ class Model:
         return np.array([i for i, c in enumerate(self.configs) if c.kind == "kinematic"], dtype=int)
 
     def config_index(self, name: str) -> int:
+        """Index in ``q`` of a configuration.
+
+        Parameters
+        ----------
+        name : str
+            A configuration name (:attr:`config_names`).
+
+        Returns
+        -------
+        int
+
+        Raises
+        ------
+        KeyError
+            The model has no such configuration (the message lists those it has).
+        """
         try:
             return self._config_index[name]
         except KeyError:
@@ -191,11 +236,37 @@ class Model:
                            f"it has {self.config_names}") from None
 
     def frame(self, name: str) -> Frame:
+        """The frame called ``name``.
+
+        Parameters
+        ----------
+        name : str
+            A frame name (not ``"world"``).
+
+        Returns
+        -------
+        Frame
+
+        Raises
+        ------
+        KeyError
+            The model has no such frame.
+        """
         return self.frames[self._frame_index[name]]
 
     # -------------------------------------------------------------- structure
     def path(self, frame_name: str) -> list:
-        """Configuration indices on the path from the world to ``frame_name``, root first."""
+        """Configuration indices on the path from the world to ``frame_name``, root first.
+
+        Parameters
+        ----------
+        frame_name : str
+
+        Returns
+        -------
+        list of int
+            Indices into ``q`` of the configurations that move the frame.
+        """
         out = []
         name = frame_name
         while name != WORLD:
@@ -262,8 +333,18 @@ class Model:
     # ---------------------------------------------------------------- kernels
     def kernels(self, backend: str = "auto"):
         """The generated numeric kernels of this model (created, or loaded from the
-        on-disk cache, on first use). ``backend`` is ``"c"``, ``"numpy"`` or ``"auto"``
-        (C when a compiler works, else numpy); the chosen one is ``kernels().backend``."""
+        on-disk cache, on first use).
+
+        Parameters
+        ----------
+        backend : {"auto", "c", "numpy"}
+            ``"auto"``: C when a compiler works, else numpy; the chosen one is
+            ``kernels().backend``.
+
+        Returns
+        -------
+        vitraj.symbolic.kernels.Kernels
+        """
         from ..symbolic.kernels import get_kernels  # local import: model/ stays below symbolic/
 
         key = backend
@@ -274,16 +355,38 @@ class Model:
         return self._kernels[key]
 
     def mass_matrix(self, q) -> np.ndarray:
-        """Mass matrix over all configurations, shape (nq, nq) (or (N, nq, nq))."""
+        """Mass matrix over all configurations, shape (nq, nq) (or (N, nq, nq)).
+
+        Parameters
+        ----------
+        q : array (nq,) or (N, nq)
+            Configuration(s).
+        """
         q = np.asarray(q, dtype=float)
         return self.kernels().lag2(q, np.zeros_like(q))["Ldqdq"]
 
     def lagrangian(self, q, dq) -> float:
-        """``L = T - V`` (kinetic minus gravitational and spring potential), J."""
+        """``L = T - V`` (kinetic minus gravitational and spring potential), J.
+
+        Parameters
+        ----------
+        q, dq : array (nq,) or (N, nq)
+            Configuration(s) and velocities.
+
+        Returns
+        -------
+        float or ndarray (N,)
+        """
         return self.kernels().lag2(np.asarray(q, float), np.asarray(dq, float))["L"]
 
     def constraint_values(self, q) -> np.ndarray:
-        """``h(q)``, shape (nc,) (the same as calling ``model.constraints(q)``)."""
+        """``h(q)``, shape (nc,) or (N, nc) (the same as calling ``model.constraints(q)``).
+
+        Parameters
+        ----------
+        q : array (nq,) or (N, nq)
+            Configuration(s).
+        """
         return self.constraints(q)
 
     def to_pinocchio(self):
@@ -299,6 +402,28 @@ class Model:
 
 class ModelBuilder:
     """Assemble a :class:`Model` step by step; every call validates its arguments.
+
+    Every ``add_*`` call returns the builder, so that calls chain, and raises
+    :class:`ModelError` (naming the key and the reason) for a bad argument. Points,
+    where strings, springs and constraints attach, are given as a frame name (its
+    origin), as ``(frame, [x, y, z])`` (m, frame coordinates) or as a
+    :class:`~vitraj.model.elements.Point`. Conventions: :mod:`vitraj.model.elements`.
+
+    Parameters
+    ----------
+    name : str
+        The model's name.
+    gravity : sequence of 3 float
+        Uniform gravitational acceleration (m/s^2).
+    source : str
+        The model file being read, named in error messages (default ``"<builder>"``).
+    stand : str or path, optional
+        The stand file the model is played on (:attr:`Model.stand`).
+
+    Raises
+    ------
+    ModelError
+        ``gravity`` is not 3 finite numbers.
 
     Examples
     --------
@@ -454,8 +579,27 @@ class ModelBuilder:
 
     # --------------------------------------------------------------- content
     def add_body(self, name, frame, mass, com=(0.0, 0.0, 0.0), inertia=None):
-        """Attach a rigid body: mass (kg), centre of mass (frame coords) and inertia
-        about the centre of mass (3x3, or 3 principal values, or None for a point mass)."""
+        """Attach a rigid body to a frame.
+
+        Parameters
+        ----------
+        name : str
+            Unique body name.
+        frame : str
+            The frame it moves with (not ``"world"``).
+        mass : float
+            Mass (kg), >= 0.
+        com : sequence of 3 float
+            Centre of mass (m, frame coordinates).
+        inertia : array (3, 3) or (3,), optional
+            Inertia about the centre of mass in frame axes (kg m^2): a symmetric
+            positive semi-definite matrix, or its 3 principal values; None for a point
+            mass.
+
+        Returns
+        -------
+        ModelBuilder
+        """
         key = f"bodies.{name}"
         self._new_name(key, name)
         if frame == WORLD:
@@ -497,20 +641,60 @@ class ModelBuilder:
         return name
 
     def add_damping(self, config, coefficient):
-        """Viscous damping ``F = -c dq`` on a configuration (N s/m or N m s/rad)."""
+        """Viscous damping ``F = -c dq`` on a configuration.
+
+        Parameters
+        ----------
+        config : str
+            The configuration.
+        coefficient : float
+            ``c`` >= 0 (N s/m or N m s/rad).
+
+        Returns
+        -------
+        ModelBuilder
+        """
         self._config(f"damping.{config}", config)
         self.dampings.append(Damping(config, _finite(coefficient, f"damping.{config}", self.source, nonneg=True)))
         return self
 
     def add_force_input(self, name, config):
-        """An actuated generalized force ``u`` (named input) on a dynamic configuration."""
+        """An actuated generalized force ``F = u`` (named input) on a dynamic configuration.
+
+        Parameters
+        ----------
+        name : str
+            Unique input name; inputs take the columns of ``u`` in declaration order.
+        config : str
+            A dynamic configuration (``u`` in N on a translation, N m on a rotation).
+
+        Returns
+        -------
+        ModelBuilder
+        """
         self._new_name(f"inputs.{name}", name)
         self._config(f"inputs.{name}.config", config, "dynamic")
         self.force_inputs.append(ForceInput(name, config))
         return self
 
     def add_config_spring(self, name, config, stiffness, neutral=0.0):
-        """``V = k/2 (q - q0)^2`` on a configuration."""
+        """A linear spring ``V = k/2 (q - q0)^2`` on a configuration.
+
+        Parameters
+        ----------
+        name : str
+            Unique spring name.
+        config : str
+            The configuration ``q``.
+        stiffness : float
+            ``k`` >= 0 (N/m or N m/rad).
+        neutral : float
+            ``q0`` (m or rad).
+
+        Returns
+        -------
+        ModelBuilder
+        """
         key = f"springs.{name}"
         self._new_name(key, name)
         self._config(f"{key}.config", config)
@@ -520,7 +704,23 @@ class ModelBuilder:
         return self
 
     def add_point_spring(self, name, a, b, stiffness, neutral=0.0):
-        """``V = k/2 (|p_a - p_b| - L0)^2`` between two points (``L0 > 0`` keeps it smooth)."""
+        """A linear spring ``V = k/2 (|p_a - p_b| - L0)^2`` between two points.
+
+        Parameters
+        ----------
+        name : str
+            Unique spring name.
+        a, b : point
+            The end points (class docstring).
+        stiffness : float
+            ``k`` >= 0 (N/m).
+        neutral : float
+            Rest length ``L0`` (m); it must be positive, which keeps ``V`` smooth.
+
+        Returns
+        -------
+        ModelBuilder
+        """
         key = f"springs.{name}"
         self._new_name(key, name)
         L0 = _finite(neutral, f"{key}.neutral", self.source, nonneg=True)
@@ -533,7 +733,26 @@ class ModelBuilder:
 
     def add_distance_constraint(self, name, a, b, length=None, length_config=None):
         """``|p_a - p_b|^2 = L^2``: a rod of fixed ``length`` or a string whose length is
-        the kinematic configuration ``length_config``."""
+        the kinematic configuration ``length_config``.
+
+        The squared form gives the multiplier units of N/m (:mod:`vitraj.model.elements`).
+
+        Parameters
+        ----------
+        name : str
+            Unique constraint name.
+        a, b : point
+            The end points (class docstring).
+        length : float, optional
+            ``L`` (m), > 0.
+        length_config : str, optional
+            A kinematic configuration that is ``L``. Give exactly one of ``length`` and
+            ``length_config``.
+
+        Returns
+        -------
+        ModelBuilder
+        """
         key = f"constraints.{name}"
         self._new_name(key, name)
         if (length is None) == (length_config is None):
@@ -549,7 +768,24 @@ class ModelBuilder:
         return self
 
     def add_plane_constraint(self, name, point, origin, normal=(0.0, 0.0, 1.0)):
-        """Point on the plane through ``origin`` with ``normal`` (origin-frame coords)."""
+        """Point on the plane through ``origin`` with ``normal``: ``n . (p - o) = 0``.
+
+        Parameters
+        ----------
+        name : str
+            Unique constraint name.
+        point : point
+            The constrained point (class docstring).
+        origin : point
+            A point of the plane; the plane moves with its frame.
+        normal : sequence of 3 float
+            The plane's normal in the coordinates of ``origin``'s frame (non-zero;
+            normalized).
+
+        Returns
+        -------
+        ModelBuilder
+        """
         key = f"constraints.{name}"
         self._new_name(key, name)
         n = np.array(self._vec3(f"{key}.normal", normal))
@@ -561,7 +797,22 @@ class ModelBuilder:
         return self
 
     def add_point_constraint(self, name, a, b, axes="xyz"):
-        """Two points coincide along the given world axes (subset of ``"xyz"``)."""
+        """Two points coincide along the given world axes: ``e_i . (p_a - p_b) = 0``.
+
+        Parameters
+        ----------
+        name : str
+            Unique constraint name.
+        a, b : point
+            The two points (class docstring).
+        axes : str
+            Distinct letters of ``"xyz"``, one constraint row each (e.g. ``"xy"`` in a
+            plane).
+
+        Returns
+        -------
+        ModelBuilder
+        """
         key = f"constraints.{name}"
         self._new_name(key, name)
         if not isinstance(axes, str) or not axes or any(a_ not in "xyz" for a_ in axes) \
