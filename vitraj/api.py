@@ -56,6 +56,13 @@ class Desired(DesiredTrajectory):
     ``weights`` are *relative* tracking weights of the configurations (as a mapping
     file's); :class:`~vitraj.pipeline.Weights` ``tracking_rate`` [1/s] turns them into
     cost weights per second (docs/units.md).
+
+    Parameters
+    ----------
+    t, q, dq, weights, mapped, config_names, ddq, channels
+        As the :class:`~vitraj.animation.mapping.DesiredTrajectory` attributes of the
+        same names (shapes and units there); usually made by :meth:`from_arrays` or
+        :meth:`from_animation`.
     """
 
     @classmethod
@@ -116,10 +123,34 @@ class Desired(DesiredTrajectory):
 
     @classmethod
     def from_animation(cls, animation, mapping, model, dt, *, duration=None, start=None) -> Desired:
-        """A desired trajectory from an animation file (``*.anim.toml`` or ``*.bvh``)
-        and a mapping file (``*.map.toml``) or a retarget file (``*.retarget.toml``, for
-        BVH clips: :mod:`vitraj.animation.retarget`); ``duration`` and ``start`` [s] as in
-        :func:`~vitraj.animation.mapping.desired_trajectory`."""
+        """A desired trajectory from an animation file and a mapping or retarget file.
+
+        Parameters
+        ----------
+        animation : path
+            A keyframe animation (``*.anim.toml``) or a BVH clip (``*.bvh``).
+        mapping : path
+            A mapping file (``*.map.toml``) or, for a BVH clip, a retarget file
+            (``*.retarget.toml``: :mod:`vitraj.animation.retarget`).
+        model : Model
+        dt : float
+            Time step [s].
+        duration : float, optional
+            Length [s], a whole number of steps; default: the rest of the animation.
+        start : float, optional
+            Animation time [s] at ``t = 0``; default: its start.
+
+        Returns
+        -------
+        Desired
+
+        Raises
+        ------
+        AnimationFileError
+            A bad animation, mapping or retarget file (naming it and the key), or a
+            ``duration`` or ``start`` the animation does not cover; a mapping or
+            retarget file naming configurations the model does not have.
+        """
         desired, _ = _desired_from_files(model, Path(animation), Path(mapping), float(dt), duration, start)
         return cls._of(desired)
 
@@ -248,6 +279,8 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
     initial : {"auto", "desired", "hold"}
         The initial trajectory's start (docs/problem-files.md); ``"hold"``: a
         string-held start whose strings pull at least ``hold`` [N].
+    hold : float, optional
+        That tension floor [N] (default 0.1 N, the problem default ``initial.hold``).
     max_iter, atol, rtol : the PRONTO loop's (:func:`~vitraj.optimize.pronto.optimize`)
     integrator_tol : the midpoint VI's Newton tolerance
     barrier : dict, optional
@@ -368,6 +401,20 @@ def run(problem, *, observers=(), say=None) -> Result:
 
     The result's ``result.json`` holds the full resolved problem (``problem``) and its
     hash (``problem_hash``); ``run(load_result(dir).problem)`` repeats the run.
+
+    Parameters
+    ----------
+    problem : Problem or path
+        The problem, or a problem file (:func:`~vitraj.problem.load_problem`).
+    observers : sequence of callables
+        ``observer(record, problem, eta)``, called every iteration (as :func:`track`'s).
+    say : callable, optional
+        Gets progress lines (kernel generation, retargeting, desired trajectory).
+
+    Returns
+    -------
+    Result
+        ``result.save(dir)`` writes the result directory.
 
     Raises
     ------

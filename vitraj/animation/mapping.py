@@ -205,7 +205,22 @@ class DesiredTrajectory:
         return float(self.t[1] - self.t[0]) if len(self.t) > 1 else 0.0
 
     def index(self, name: str) -> int:
-        """Column of a configuration."""
+        """Column of a configuration.
+
+        Parameters
+        ----------
+        name : str
+            One of :attr:`config_names`.
+
+        Returns
+        -------
+        int
+
+        Raises
+        ------
+        KeyError
+            No such configuration (the message lists them).
+        """
         try:
             return self.config_names.index(name)
         except ValueError:
