@@ -69,9 +69,10 @@ class Weights:
     it. Values in SI units: a weight on an angle is per rad^2 and second, on a length
     per m^2 and second, and so on. Defaults: the seed paper's waving arm at
     ``dt = 0.01 s``, with the numbers the discrete optimizer used per step before
-    (docs/units.md, section 3).
+    (docs/units.md, section 3). Each parameter is kept as the attribute of the same
+    name.
 
-    Attributes
+    Parameters
     ----------
     tracking_rate : float
         [1/s] A configuration's weight is ``tracking_rate`` times its relative weight
@@ -106,7 +107,23 @@ class Weights:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> Weights:
-        """From a problem's ``weights`` table (unknown keys are an error)."""
+        """From a problem's ``weights`` table.
+
+        Parameters
+        ----------
+        d : dict or None
+            Weight name -> value (the parameters above); missing ones keep their
+            defaults.
+
+        Returns
+        -------
+        Weights
+
+        Raises
+        ------
+        ValueError
+            An unknown weight name.
+        """
         d = dict(d or {})
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
@@ -128,7 +145,20 @@ class Weights:
         return np.full(len(names), float(value))
 
     def configuration_weights(self, model, desired) -> np.ndarray:
-        """(nq,) weights [1/s] of the configurations' tracking errors."""
+        """(nq,) weights [1/s per unit^2] of the configurations' tracking errors:
+        ``tracking_rate * desired.weights``, with ``configurations`` overriding.
+
+        Parameters
+        ----------
+        model : Model
+        desired : DesiredTrajectory
+            Its ``weights`` are the relative ones.
+
+        Raises
+        ------
+        WeightError
+            ``configurations`` names a configuration the model does not have.
+        """
         w = self.tracking_rate * np.asarray(desired.weights, dtype=float)
         for name, value in self.configurations.items():
             if name not in model.config_names:
@@ -139,7 +169,25 @@ class Weights:
 
     def resolved(self, model, desired) -> dict:
         """Every weight per name, as the run uses them (for ``result.json``), and the
-        desired trajectory's relative configuration weights (``relative``)."""
+        desired trajectory's relative configuration weights (``relative``).
+
+        Parameters
+        ----------
+        model : Model
+        desired : DesiredTrajectory
+
+        Returns
+        -------
+        dict
+            ``configurations``, ``relative``, ``dynamic_rate``, ``kinematic_velocity``,
+            ``input``, ``kinematic_acceleration`` (each name -> weight),
+            ``terminal_s`` and ``units``.
+
+        Raises
+        ------
+        WeightError
+            A weight table names something the model does not have.
+        """
         D, K = list(model.dynamic_names), list(model.kinematic_names)
         inputs = list(model.input_names) + K
         return {"configurations": dict(zip(model.config_names, self.configuration_weights(model, desired).tolist())),
