@@ -114,13 +114,19 @@ class ProblemFileError(ValueError):
 
     The message is one line: where the value came from (the file, or a flag), the
     dotted key when known, and the reason, e.g.
-    ``arm.problem.toml: weights.input: must be >= 0, got -1``.
+    ``arm.problem.toml: weights.input: must be >= 0, got -1``. Each parameter is kept
+    as the attribute of the same name.
 
-    Attributes
+    Parameters
     ----------
-    source : str or None
-    key : str or None
+    source : str or Path or None
+        The file, or the flag, the value came from (kept as a str).
     reason : str
+        What is wrong with it.
+    key : str, optional
+        The dotted key, e.g. ``"weights.input"``.
+    line : int, optional
+        The line of the file (a TOML syntax error).
     """
 
     def __init__(self, source, reason: str, *, key: str | None = None, line: int | None = None):
@@ -382,15 +388,25 @@ def _schedule(c, value, method, has_constraints):
 class Problem:
     """A checked, fully resolved problem (module docstring).
 
-    Use :func:`load_problem` or :meth:`from_dict`; :meth:`resolved` gives the plain
-    dict (JSON and TOML ready), :meth:`with_overrides` a changed copy.
+    Use :func:`load_problem` or :meth:`from_dict`, which check and resolve the problem;
+    the constructor takes one already resolved. :meth:`resolved` gives the plain dict
+    (JSON and TOML ready), :meth:`with_overrides` a changed copy.
 
-    Attributes
+    Parameters
     ----------
-    source : str or None
-        The file it was read from.
     data : dict
-        The resolved problem (do not modify; see :meth:`resolved`).
+        The resolved problem, kept as ``data`` (do not modify; see :meth:`resolved`).
+    source : str or Path, optional
+        The file it was read from, kept as ``source`` (a str).
+    raw : dict, optional
+        The tables as given, before defaults were filled in (default: a copy of
+        ``data``); :meth:`with_overrides` changes these and resolves them again.
+    origins : optional
+        Where each value came from, for error messages (internal; default: all from
+        ``source``).
+    base : str or Path, optional
+        Folder that relative paths of ``raw`` are relative to (default: the current
+        directory).
     """
 
     def __init__(self, data: dict, source=None, raw=None, origins=None, base=None):
@@ -403,8 +419,27 @@ class Problem:
     # ---------------------------------------------------------------- building
     @classmethod
     def from_dict(cls, data: dict, source=None, base=None) -> Problem:
-        """Check and resolve a problem given as a dict (the TOML file's tables);
-        relative paths are relative to ``base`` (default: the current directory)."""
+        """Check and resolve a problem given as a dict (the TOML file's tables).
+
+        Parameters
+        ----------
+        data : dict
+            The tables of a problem file (docs/problem-files.md).
+        source : str, optional
+            Where they come from, named in error messages.
+        base : str or Path, optional
+            Folder that relative paths are relative to (default: the current
+            directory).
+
+        Returns
+        -------
+        Problem
+
+        Raises
+        ------
+        ProblemFileError
+            An unknown key or a bad value (with the dotted key).
+        """
         base = Path(base).absolute() if base is not None else Path.cwd()  # resolved paths are absolute
         origins = _Origins(source)
         return cls(_validate(data, origins, base), source, copy.deepcopy(data), origins, base)
@@ -497,7 +532,20 @@ class Problem:
 
     def error(self, key: str, reason: str) -> ProblemFileError:
         """A located error for the value at ``key`` (for checks made when the problem
-        is run, e.g. a configuration name the model does not have)."""
+        is run, e.g. a configuration name the model does not have).
+
+        Parameters
+        ----------
+        key : str
+            The dotted key of the value, e.g. ``"weights.configurations.wrist"``.
+        reason : str
+
+        Returns
+        -------
+        ProblemFileError
+            Naming the file or flag that gave the value (not raised: the caller
+            raises it).
+        """
         source, where = self._origins.locate(key)
         return ProblemFileError(source, reason, key=where)
 

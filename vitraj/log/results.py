@@ -336,16 +336,20 @@ def constraints_meta(run, min_tension, stand) -> dict:
 class Result:
     """An optimization result: its ``result.npz`` arrays and ``result.json`` metadata
     (module docstring), made from a run (:meth:`from_run`) or read from a directory
-    (:func:`load_result`).
+    (:func:`load_result`). An array is also an attribute: ``result.q`` is
+    ``result.arrays["q"]``. Each parameter is kept as the attribute of the same name.
 
-    Attributes
+    Parameters
     ----------
     arrays : dict of ndarray
+        The ``result.npz`` arrays by key (:data:`ARRAYS`: shapes and units).
     meta : dict
-    run : vitraj.pipeline.TrackingRun or None
+        The ``result.json`` metadata (:data:`META`).
+    run : vitraj.pipeline.TrackingRun, optional
         The run's objects (model, system, cost, optimizer result) when made from one.
-    model : Model or None
-    path : Path or None
+    model : Model, optional
+        The run's model; default ``run.model`` (None without a run).
+    path : Path, optional
         The directory it was read from or last saved to.
     """
 
@@ -477,8 +481,32 @@ class Result:
         """Write the result directory atomically (:func:`write_run`): ``result.npz``,
         ``result.json``, ``problem.toml`` (when made from a problem), the figures
         (:mod:`vitraj.log.figures`) and ``recording.rrd`` (:mod:`vitraj.log.rerun_log`).
-        ``history``: an iteration log for the recording (default: the arrays'
-        history). Returns the directory."""
+
+        Parameters
+        ----------
+        out_dir : str or Path
+            The result directory; an existing one is replaced only when it is a vitraj
+            result (module docstring).
+        figures : bool
+            Write the figures.
+        recording : bool
+            Write ``recording.rrd``.
+        history : IterationLog, Mapping or list, optional
+            An iteration log for the recording (default: the arrays' history).
+        model : Model, optional
+            The model the figures and the recording draw; default :attr:`model`, else
+            the model file ``meta["model"]`` names.
+
+        Returns
+        -------
+        Path
+            The directory.
+
+        Raises
+        ------
+        OutputError
+            ``out_dir`` holds something vitraj did not write (nothing is touched).
+        """
         mdl = model if model is not None else self.model
         if mdl is None and (figures or recording):
             from .geometry import run_model
@@ -503,7 +531,23 @@ class Result:
 
 def load_result(path) -> Result:
     """Read a result directory (``result.npz`` and ``result.json``) into a
-    :class:`Result`."""
+    :class:`Result`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The directory, or a file in it (e.g. its ``result.json``).
+
+    Returns
+    -------
+    Result
+        Without ``run``; ``path`` is the directory.
+
+    Raises
+    ------
+    FileNotFoundError
+        The directory has no ``result.npz``.
+    """
     d = Path(path)
     if d.is_file():
         d = d.parent
