@@ -180,6 +180,13 @@ def test_resume_after_a_killed_sweep_loses_no_finished_case(tmp_path, capsys):
     finally:
         os.killpg(proc.pid, signal.SIGKILL)   # the command and its cluster's worker processes
         proc.wait()
+        gone = time.time() + 30               # and they are gone (not merely signalled)
+        while time.time() < gone:
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.05)
     finished = [c for c in sweep.cases if (out / "cases" / c.dirname / "result.json").is_file()]
     assert 2 <= len(finished) < len(sweep.cases), "the sweep finished before it could be killed"
     kept = {c.dirname: (out / "cases" / c.dirname / "result.npz").read_bytes() for c in finished}
