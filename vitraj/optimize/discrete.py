@@ -13,7 +13,8 @@ problem is not), the dynamics' curvature terms ``z.f`` are scaled by
 ``theta = 1/2, 1/4, ...`` down to
 ``newton_min_theta`` (recorded as a fallback note); below that,
 :class:`~vitraj.control.NotPositiveDefiniteError` makes the loop fall back to
-quasi-Newton. With the cost's ½
+quasi-Newton (globalizations measured and rejected, also with constraints:
+docs/algorithms.md §4, docs/constraints.md §4). With the cost's ½
 convention, ``Dg.zeta = sum_k (a_k.z_k + b_k.v_k) + r_N.z_N`` where ``a, b, r_N`` are
 the cost gradients of :class:`~vitraj.optimize.cost.TrackingCost`.
 """
