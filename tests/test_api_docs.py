@@ -11,11 +11,9 @@ Parameters`` section (``a, b : type`` documents both ``a`` and ``b``).
 import inspect
 import warnings
 
-import pytest
+from numpydoc import docscrape  # the test extra has it
 
 import vitraj
-
-docscrape = pytest.importorskip("numpydoc.docscrape", reason="numpydoc comes with the docs extra")
 
 SECTIONS = ("Parameters", "Other Parameters")
 
