@@ -197,7 +197,7 @@ def test_port_vanishes_for_good(tmp_path):
 
 
 def test_sigint_turns_torque_off(tmp_path):
-    result = write_synthetic_arm_result(tmp_path / "result.npz", duration=2.0)
+    result = write_synthetic_arm_result(tmp_path / "result.npz", duration=4.0)
     out = tmp_path / "out"
     with SimulatedBus(DXL_STAND, tmp_path / "bus.jsonl") as sim:
         env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -212,6 +212,7 @@ def test_sigint_turns_torque_off(tmp_path):
                 break
             assert host.poll() is None, host.stderr.read()
             time.sleep(0.01)
+        sent_before = (out / "recording.jsonl").read_text().count('"type":"cmd"')
         host.send_signal(signal.SIGINT)
         rc = host.wait(10)
         err = host.stderr.read()
@@ -224,7 +225,8 @@ def test_sigint_turns_torque_off(tmp_path):
     assert_torque_off_everywhere(summary)
     rec = read_recording(out / "recording.jsonl")
     ticks = [c["tick"] for c in rec["cmd"]]
-    assert ticks == list(range(len(ticks))) and 80 <= len(ticks) <= 110
+    # within 0.3 s of the signal (counted from the set-points recorded when it was sent)
+    assert ticks == list(range(len(ticks))) and sent_before <= len(ticks) <= sent_before + 30
     got = goal_writes(ev)
     # the loop's writes (the one in flight at the signal may be unrecorded), then the
     # stop's hold-position write

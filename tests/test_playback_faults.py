@@ -100,11 +100,12 @@ def _wait_for_cmd_lines(path, n, proc, timeout=20.0):
 
 
 def test_sigint_stops_and_disables(tmp_path):
-    result = write_synthetic_result(tmp_path / "result.npz", duration=1.5)
+    result = write_synthetic_result(tmp_path / "result.npz", duration=4.0)
     out = tmp_path / "out"
     with SimulatedStand(BENCH, tmp_path / "sim.jsonl") as sim:
         host = _host(tmp_path, sim.port, result, out)
         _wait_for_cmd_lines(out / "recording.jsonl", 80, host)
+        sent_before = (out / "recording.jsonl").read_text().count('"type":"cmd"')
         host.send_signal(signal.SIGINT)  # a real SIGINT, as from Ctrl-C
         rc = host.wait(10)
         err = host.stderr.read()
@@ -121,7 +122,9 @@ def test_sigint_stops_and_disables(tmp_path):
     assert_stand_at_rest(summary, ev)
     rec = read_recording(out / "recording.jsonl")
     ticks = [c["tick"] for c in rec["cmd"]]
-    assert ticks == list(range(len(ticks))) and 80 <= len(ticks) <= 80 + 20
+    # it stops within 0.3 s of the signal (counted from the set-points recorded when it
+    # was sent: a loaded machine may delay the test itself)
+    assert ticks == list(range(len(ticks))) and sent_before <= len(ticks) <= sent_before + 30
     rx = received_setpoints(ev)
     assert sorted(rx) == ticks and all(rx[c["tick"]] == c["c"] for c in rec["cmd"])
     assert rec["end"]["status"] == "interrupted"

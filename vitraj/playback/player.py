@@ -25,7 +25,9 @@ vitraj's line protocol or Dynamixel servos):
    * ``max_bad_frames`` consecutive corrupt replies -> fault;
    * ``max_consecutive_misses`` deadline misses -> fault;
    * a recording that cannot be written (disk full) -> fault;
-   * a port error -> fault; Ctrl-C (SIGINT) or SIGTERM -> interrupted.
+   * a port error -> fault; Ctrl-C (SIGINT) or SIGTERM -> interrupted (held back
+     while a set-point is sent and recorded, so the recording holds every set-point
+     the stand received).
 
 4. Shutdown, always (``finally``), with SIGINT ignored, and *before anything
    else is written*: after a fault or an interrupt stop then disable; after
@@ -116,6 +118,9 @@ class PlaybackOutcome:
         return EXIT_CODES[self.status]
 
 
+#: signals held back while one set-point is sent and recorded (delivered right after)
+_DEFERRED = {signal.SIGINT, signal.SIGTERM}
+
 class _Interrupted(BaseException):
     pass
 
@@ -188,6 +193,7 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
     loop: RateLoop | None = None
     enabled = False
     main_thread = threading.current_thread() is threading.main_thread()
+    defer = main_thread and hasattr(signal, "pthread_sigmask")
     old_term = None
 
     def _on_term(signum, frame):  # noqa: ARG001
@@ -257,10 +263,18 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
                 if new is not None:
                     extra = {"k": new[0], "xhat": new[1], "du": new[2]}
             counts = stand.to_counts(x)
-            driver.send_setpoint(j, counts)
-            lag.sent(j, now, x)
-            outcome.ticks_sent = j + 1
-            rec.cmd(j, now, late, plan.phase[j], x, counts, **extra)
+            # a set-point the stand received is in the recording: Ctrl-C and SIGTERM
+            # wait (blocked, then delivered) until it is both sent and recorded
+            if defer:
+                signal.pthread_sigmask(signal.SIG_BLOCK, _DEFERRED)
+            try:
+                driver.send_setpoint(j, counts)
+                lag.sent(j, now, x)
+                outcome.ticks_sent = j + 1
+                rec.cmd(j, now, late, plan.phase[j], x, counts, **extra)
+            finally:
+                if defer:
+                    signal.pthread_sigmask(signal.SIG_UNBLOCK, _DEFERRED)
             for fb in driver.poll():
                 if len(fb.counts) != stand.n_axes:
                     rec.event("bad_feedback", t_mono=fb.t, tick=fb.tick, counts=list(fb.counts),
