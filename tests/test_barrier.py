@@ -113,3 +113,83 @@ def test_constraint_costs_tracking_and_holds():
     report = problem.barrier.report(res.trajectory)
     assert report and all(r["constraint"] == floor.names[0] for r in report)
     assert all(r["multiplier"] > 0 for r in report)
+
+
+def _dense_lq(A, B, Q, S, R, P, a, b):
+    """The minimizer of the LQ problem of vitraj.control.discrete (``½ z'Qz + z'Sv + ½ v'Rv
+    + a'z + b'v`` per step, ``½ z_N'P z_N``, ``z_{k+1} = A z_k + B v_k``, ``z_0 = 0``) by
+    eliminating the states and solving the dense normal equations: ``(dX, dU)``."""
+    N, nx, nu = B.shape
+    Phi = np.zeros((N + 1, nx, N * nu))  # z_k = Phi_k v
+    for k in range(N):
+        Phi[k + 1] = A[k] @ Phi[k]
+        Phi[k + 1][:, k * nu:(k + 1) * nu] += B[k]
+    H, g = np.zeros((N * nu, N * nu)), np.zeros(N * nu)
+    for k in range(N):
+        E = np.zeros((nu, N * nu))
+        E[:, k * nu:(k + 1) * nu] = np.eye(nu)
+        H += Phi[k].T @ Q[k] @ Phi[k] + Phi[k].T @ S[k] @ E + E.T @ S[k].T @ Phi[k] + E.T @ R[k] @ E
+        g += Phi[k].T @ a[k] + E.T @ b[k]
+    H += Phi[N].T @ P @ Phi[N]
+    v = np.linalg.solve(H, -g)
+    return Phi @ v, v.reshape(N, nu)
+
+
+def test_second_order_correction_matches_its_definition():
+    """docs/constraints.md §4, eqs. (4.1)-(4.2), on the string arm with a tension floor
+    0.05 N below the initial trajectory's smallest tension (eps = 100): the defects are
+    the tensions' departures from their linearization (the linearization by central
+    differences along the projection, since DP.zeta = zeta), they are second order in
+    the step, the correction is the minimizer of the model with the defects' linear term
+    (a dense solve of the same LQ problem as reference), and it cuts the defects and
+    turns an infeasible trial into one that passes Armijo."""
+    from vitraj.optimize.barrier import Continuation
+
+    sysd, cost, eta0 = _arm_problem()
+    T0 = TensionLimit(sysd).tensions(eta0)[1:, 0]
+    floor = TensionLimit(sysd, float(T0.min()) - 0.05)
+    problem = DiscreteProblem(sysd, cost, constraints=[floor])
+    bar = problem.barrier
+    Continuation(bar).start(eta0)
+    assert bar.delta == 0 and bar.epsilon == 100 and np.isclose(bar.min_scaled(eta0), 0.05 / floor.scale[0])
+    lin = problem.linearize(eta0)
+    K = problem.projection_gains(eta0, lin)
+    zeta, dgz = problem.descent(eta0, lin, K, "quasi-newton")
+    dX, dU = zeta
+
+    def along(gamma):
+        return problem.project(problem.step(eta0, zeta, gamma), K)
+
+    h = 1e-4
+    slope = (floor.values(along(h)) - floor.values(along(-h))) / (2 * h)  # grad c . zeta
+    defects = {}
+    for gamma in (0.1, 0.03, 0.01):
+        trial = along(gamma)
+        e_ref = np.minimum(floor.values(trial) - floor.values(eta0) - gamma * slope, 0.0)
+        e = bar.defects(eta0, lin, trial, zeta, gamma)[0]
+        np.testing.assert_allclose(e, e_ref, rtol=0, atol=1e-6 * np.abs(e_ref).max())
+        defects[gamma] = np.abs(e).max()
+    assert 0.8 * 9 < defects[0.03] / defects[0.01] < 1.25 * 9  # second order in the step
+
+    # the correction: the same model (quasi-Newton blocks) with the linear term of eq. (4.2)
+    Q, S, R, P = problem._hessians(eta0, lin)
+    t = bar.terms(eta0, lin)
+    cX, cU = t["_jacobians"][0]
+    for gamma in (0.1, 0.03):
+        trial = along(gamma)
+        we = t["_g2"][0] * bar.defects(eta0, lin, trial, zeta, gamma)[0]
+        a, b = np.einsum("km,kmn->kn", we, cX), np.einsum("km,kmn->kn", we, cU)
+        ref_dX, ref_dU = _dense_lq(lin.A, lin.B, Q, S, R, P, a, b)
+        X, U = problem.correct(eta0, lin, zeta, gamma, trial)
+        scale = np.abs(ref_dU).max()
+        np.testing.assert_allclose(U - (eta0.U + gamma * dU), ref_dU, rtol=0, atol=1e-6 * scale)
+        np.testing.assert_allclose(X - (eta0.X + gamma * dX), ref_dX, rtol=0, atol=1e-6 * np.abs(ref_dX).max())
+        corrected = problem.project((X, U), K)
+        after = np.abs(bar.defects(eta0, lin, corrected, zeta, gamma)[0]).max()
+        assert after < 0.2 * np.abs(bar.defects(eta0, lin, trial, zeta, gamma)[0]).max()
+    g0 = problem.cost(eta0)
+    assert not np.isfinite(problem.cost(along(0.1)))  # the trial leaves the feasible set
+    corrected = problem.project(problem.correct(eta0, lin, zeta, 0.1, along(0.1)), K)
+    assert bar.min_scaled(corrected) > 0.5 * bar.min_scaled(eta0) and problem.cost(corrected) < g0 + 1e-4 * 0.1 * dgz
+    problem.second_order_correction = False
+    assert problem.correct(eta0, lin, zeta, 0.1, along(0.1)) is None

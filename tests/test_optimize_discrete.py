@@ -11,7 +11,7 @@ from vitraj.model.model import ModelBuilder
 from vitraj.optimize.constraints import LinearLimits, TensionLimit
 from vitraj.optimize.cost import TrackingCost, kinematic_acceleration_weights
 from vitraj.optimize.discrete import DiscreteProblem, initial_trajectory
-from vitraj.optimize.pronto import OptimizationWarning, Schedule
+from vitraj.optimize.pronto import OptimizationWarning, Schedule, optimize
 
 
 def mass_spring():
@@ -193,3 +193,58 @@ def test_newton_converges_quadratically_on_pendulum_swingup():
     # quadratic: the exponent of successive |Dg.zeta| is about 2 (log ratio >= 1.6)
     for d0, d1 in zip(tail[:-1], tail[1:]):
         assert np.log(d1) / np.log(d0) >= 1.6, tail
+
+
+class _Valley:
+    """A toy time base for the loop alone: ``g(x) = (x_1 - x_0^2)^2 + 0.01 x_0^2`` on R^2
+    with the identity projection and the steepest direction ``-grad g``; its full step
+    from ``(1, 1)`` overshoots. ``correct`` returns ``corrected`` and records its calls."""
+
+    def __init__(self, corrected):
+        self.corrected, self.calls = corrected, []
+
+    def cost(self, x):
+        return float((x[1] - x[0] ** 2) ** 2 + 0.01 * x[0] ** 2)
+
+    def linearize(self, x):
+        return None
+
+    def projection_gains(self, x, lin):
+        return None
+
+    def descent(self, x, lin, K, method):
+        grad = np.array([-4 * x[0] * (x[1] - x[0] ** 2) + 0.02 * x[0], 2 * (x[1] - x[0] ** 2)])
+        return -grad, float(-grad @ grad)
+
+    def step(self, x, zeta, gamma):
+        return x + gamma * zeta
+
+    def project(self, xi, K):
+        return np.asarray(xi, float)
+
+    def correct(self, x, lin, zeta, gamma, trial, xi=None):
+        self.calls.append((gamma, xi))
+        return None if xi is not None else self.corrected
+
+
+def test_loop_tries_a_second_order_correction_of_the_rejected_full_step():
+    """pronto.optimize: a rejected full step is corrected before backtracking (only the
+    full step, docs/constraints.md §4); the corrected trial is accepted when it passes
+    Armijo, else the loop backtracks as before."""
+    x0 = np.array([1.0, 1.0])  # grad = (0.02, 0): Dg.zeta = -4e-4, full step to (0.98, 1)
+    good = _Valley(corrected=np.array([0.98, 0.98 ** 2]))  # on the valley floor
+    assert good.cost(good.step(x0, *good.descent(x0, None, None, "steepest")[:1], 1.0)) > good.cost(x0) - 1e-4 * 4e-4
+    with pytest.warns(OptimizationWarning):  # one iteration: not converged
+        res = optimize(good, x0, schedule="steepest", max_iter=1)
+    rec = res.history[0]
+    np.testing.assert_array_equal(res.trajectory, good.corrected)
+    assert rec.step == 1.0 and rec.backtracks == 0 and "second-order correction (1)" in rec.fallbacks
+    assert good.calls == [(1.0, None)]
+
+    bad = _Valley(corrected=np.array([5.0, 0.0]))  # worse: rejected, then the loop backtracks
+    with pytest.warns(OptimizationWarning):
+        res = optimize(bad, x0, schedule="steepest", max_iter=1)
+    rec = res.history[0]
+    assert rec.backtracks > 0 and not any("correction" in f for f in rec.fallbacks)
+    np.testing.assert_allclose(res.trajectory, x0 + rec.step * np.array([-0.02, 0.0]))
+    assert [c[0] for c in bad.calls] == [1.0, 1.0]  # the full step only, corrected until None

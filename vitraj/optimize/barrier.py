@@ -263,7 +263,7 @@ class Barrier:
         pd = self.primal_dual and self.delta == 0.0
         if pd:
             self._update_duals(eta, scaled)
-        g1s, jacobians = [], []
+        g1s, g2s, jacobians = [], [], []
         for i, (c, x) in enumerate(zip(self.constraints, scaled)):
             active = np.isfinite(x)
             _, d1, d2 = beta(np.where(active, x, 1.0), self.delta)
@@ -276,8 +276,9 @@ class Barrier:
             b += (g1[:, None, :] @ cU)[:, 0]
             self._gauss_newton(cX, cU, g2, Q, S, R)
             g1s.append(g1)
+            g2s.append(g2)
             jacobians.append((cX, cU))
-        return {"a": a, "b": b, "Q": Q, "S": S, "R": R, "_g1": g1s, "_pd": pd, "_scaled": scaled,
+        return {"a": a, "b": b, "Q": Q, "S": S, "R": R, "_g1": g1s, "_g2": g2s, "_pd": pd, "_scaled": scaled,
                 "_jacobians": jacobians}
 
     def _exact_blocks(self, eta, lin, first):
@@ -286,14 +287,52 @@ class Barrier:
         nx, N, nU = eta.X.shape[1], len(eta.U), eta.U.shape[1]
         Q, S, R = np.zeros((N, nx, nx)), np.zeros((N, nx, nU)), np.zeros((N, nU, nU))
         w = self.epsilon * self.dt
+        first["_g2_exact"] = []
         for i, (c, x, (cX, cU)) in enumerate(zip(self.constraints, first["_scaled"], first["_jacobians"])):
             inside = np.isfinite(x) & (x < 1)
             xs = np.where(inside, x, 0.5)
             d2 = np.where(inside, self.duals[i] / (self.epsilon * xs) * (1.0 - xs * xs), 0.0)
+            first["_g2_exact"].append(w * d2 / c.scale ** 2)
             if not d2.any():
                 continue
             self._gauss_newton(cX, cU, w * d2 / c.scale ** 2, Q, S, R)
         return Q, S, R
+
+    def defects(self, eta, lin, trial, zeta, gamma) -> list:
+        """Per constraint object (N, m), in the row's units: how far each entry of
+        ``trial = P(eta + gamma zeta)`` (or of a correction of it) fell below its
+        linearized prediction, ``min(0, c(trial) - c(eta) - gamma grad c . zeta)``
+        (docs/constraints.md, eq. 4.1); 0 where unconstrained. ``zeta = (dX, dU)``."""
+        first = self.terms(eta, lin)
+        dX, dU = zeta
+        out = []
+        for c, x, xt, (cX, cU) in zip(self.constraints, first["_scaled"], self.scaled(trial), first["_jacobians"]):
+            ok = np.isfinite(x) & np.isfinite(xt)
+            step = (cX @ dX[:-1, :, None] + cU @ dU[:, :, None])[:, :, 0]
+            e = c.scale * (np.where(ok, xt, 0.0) - np.where(ok, x, 0.0)) - gamma * step
+            out.append(np.where(ok, np.minimum(e, 0.0), 0.0))
+        return out
+
+    def correction_gradient(self, eta, lin, trial, zeta, gamma, exact=False):
+        """The linear term of a second-order correction (docs/constraints.md, eq. 4.2):
+        ``sum_i sigma_i e_i grad c_i`` per step, with ``e`` the :meth:`defects` of
+        ``trial`` and ``sigma = d2 B / d c2`` the barrier's curvature in the descent
+        model (``exact``: eq. 3.2, else the regularized form). Returns ``(a, b, e_min)``,
+        the gradients (N, nx), (N, nU) and the most negative scaled defect, or None when
+        no entry the barrier acts on fell below its prediction."""
+        first = self.terms(eta, lin, exact=exact)
+        g2s = first["_g2_exact"] if exact and first["_pd"] else first["_g2"]
+        a, b = np.zeros((len(eta.U), eta.X.shape[1])), np.zeros(eta.U.shape)
+        worst = 0.0
+        for c, e, g2, (cX, cU) in zip(self.constraints, self.defects(eta, lin, trial, zeta, gamma), g2s,
+                                      first["_jacobians"]):
+            we = g2 * e
+            if not we.any():
+                continue
+            worst = min(worst, float((e[we != 0] / np.broadcast_to(c.scale, e.shape)[we != 0]).min()))
+            a += np.einsum("km,kmn->kn", we, cX)
+            b += np.einsum("km,kmn->kn", we, cU)
+        return None if worst == 0.0 else (a, b, worst)
 
 
 @dataclass

@@ -16,7 +16,9 @@ problem is not), the dynamics' curvature terms ``z.f`` are scaled by
 quasi-Newton (globalizations measured and rejected, also with constraints:
 docs/algorithms.md §4, docs/constraints.md §4). With the cost's ½
 convention, ``Dg.zeta = sum_k (a_k.z_k + b_k.v_k) + r_N.z_N`` where ``a, b, r_N`` are
-the cost gradients of :class:`~vitraj.optimize.cost.TrackingCost`.
+the cost gradients of :class:`~vitraj.optimize.cost.TrackingCost`. With constraints, a
+rejected full step is corrected to second order before the line search backtracks
+(:meth:`DiscreteProblem.correct`, docs/constraints.md §4, eqs. 4.1-4.2).
 """
 
 from __future__ import annotations
@@ -187,6 +189,7 @@ class DiscreteProblem:
                     if theta < self.newton_min_theta:
                         raise first_error from None
             self.newton_theta = theta
+            self._model = (A, B, cQ, cS, cR, cP, (fXX, fXU, fUU), theta, exact and not regularized)
             if first_error is not None:
                 self.notes.append(f"newton: {first_error}; " + ("barrier curvature regularized; " if regularized else "")
                                   + f"dynamics curvature scaled by {theta:g}")
@@ -196,9 +199,42 @@ class DiscreteProblem:
         else:
             raise ValueError(f"unknown descent method {method!r}")
         sol = riccati(A, B, Q, R, P, S=S, a=a, b=b, r_N=rN)
+        self._model = (A, B, Q, S, R, P, None, 1.0, False)
         dX, dU = sol["dX"], sol["dU"]
         dgz = float(np.einsum("ni,ni->", a, dX[:-1]) + np.einsum("ni,ni->", b, dU) + rN @ dX[-1])
         return (dX, dU), dgz
+
+    #: correct a rejected full step to second order before backtracking (docs/constraints.md §4)
+    second_order_correction = True
+
+    def correct(self, eta, lin, zeta, gamma, trial, xi=None):
+        """A second-order correction of the rejected line-search trial ``trial = P(xi)``,
+        ``xi`` the curve ``eta + gamma zeta`` (default) or a previous correction of it
+        (docs/constraints.md §4, eq. 4.1): ``xi + delta``, with ``delta`` the minimizer
+        over the tangent space at ``eta`` of the last descent model with the linear term
+        of :meth:`~vitraj.optimize.barrier.Barrier.correction_gradient`, which brings
+        the constraint entries that ``trial`` left below their linearized prediction back
+        toward it. None with the approximate barrier, when nothing fell below its
+        prediction, or when a repeated correction did not shrink the largest such defect
+        by 1 %."""
+        if not self.second_order_correction or self.barrier is None or self.barrier.delta > 0 \
+                or getattr(self, "_model", None) is None:
+            return None
+        A, B, Q, S, R, P, curvature, theta, exact = self._model
+        terms = self.barrier.correction_gradient(eta, lin, trial, zeta, gamma, exact=exact)
+        if terms is None:
+            return None
+        a, b, worst = terms
+        if xi is not None and worst < 0.99 * self._correction_defect:  # both negative: not shrinking
+            return None
+        self._correction_defect = worst
+        try:
+            sol = riccati(A, B, Q, R, P, S=S, a=a, b=b, r_N=np.zeros(A.shape[1]), curvature=curvature, theta=theta)
+        except NotPositiveDefiniteError:
+            return None
+        if xi is None:
+            xi = self.step(eta, zeta, gamma)
+        return xi[0] + sol["dX"], xi[1] + sol["dU"]
 
     def step(self, eta, zeta, gamma):
         dX, dU = zeta

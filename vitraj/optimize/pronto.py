@@ -18,7 +18,9 @@ linearization, the projection, the LQ descent direction and the cost. Each itera
 4. Armijo: the first ``gamma = beta^j`` with
    ``g(P(eta + gamma zeta)) <= g(eta) + alpha gamma Dg.zeta``; a trial whose projection
    fails to simulate, or that the problem does not find ``acceptable``, counts as
-   rejected;
+   rejected; a rejected full step (``gamma = 1``) is first corrected to second order
+   when the problem can (``correct``, up to :data:`MAX_CORRECTIONS` times, each
+   corrected trial tested by the same rule; docs/constraints.md §4);
 5. ``eta_{i+1} = P(eta_i + gamma zeta)``.
 
 Solvers know nothing about output: observers (callables) receive every
@@ -37,6 +39,8 @@ import numpy as np
 from ..control import NotPositiveDefiniteError
 
 METHOD_ORDER = ("steepest", "quasi-newton", "newton")
+#: most second-order corrections of one rejected trial (IPOPT's p_max)
+MAX_CORRECTIONS = 4
 
 
 class OptimizationWarning(UserWarning):
@@ -172,6 +176,7 @@ def optimize(problem, eta0, schedule="quasi-newton", max_iter=50, atol=1e-9, rto
     gains = None
     acceptable = getattr(problem, "acceptable", None)
     continuation = getattr(problem, "continuation", None)
+    correct = getattr(problem, "correct", None)
     for i in range(max_iter + 1):
         t_it = time.perf_counter()
         lin = problem.linearize(eta)
@@ -206,13 +211,31 @@ def optimize(problem, eta0, schedule="quasi-newton", max_iter=50, atol=1e-9, rto
             _notify(observers, history[-1], problem, eta)
             break
         gamma, accepted = 1.0, None
+
+        def passes(trial, g_trial):
+            return (np.isfinite(g_trial) and g_trial <= g + armijo_alpha * gamma * dgz
+                    and (acceptable is None or acceptable(trial, eta)))
+
         for j in range(max_backtracks + 1):
             try:
                 trial = problem.project(problem.step(eta, zeta, gamma), gains)
                 g_trial = problem.cost(trial)
-                if (np.isfinite(g_trial) and g_trial <= g + armijo_alpha * gamma * dgz
-                        and (acceptable is None or acceptable(trial, eta))):
+                if passes(trial, g_trial):
                     accepted = (trial, g_trial, j)
+                    break
+                # a rejected full step: second-order corrections before backtracking [WB06]
+                xi = None
+                for p in range(MAX_CORRECTIONS if correct is not None and j == 0 else 0):
+                    xi = correct(eta, lin, zeta, gamma, trial, xi)
+                    if xi is None:
+                        break
+                    trial = problem.project(xi, gains)
+                    g_trial = problem.cost(trial)
+                    if passes(trial, g_trial):
+                        accepted = (trial, g_trial, j)
+                        fallbacks.append(f"second-order correction ({p + 1})")
+                        break
+                if accepted is not None:
                     break
             except ProjectionFailure:
                 pass  # left the projection's domain: rejected
@@ -287,7 +310,10 @@ class Problem(Protocol):
     ``continuation``, an object with ``advance(eta, g, dgz, solved, iteration) -> note
     or None`` (move to the next stage of a continuation, changing the cost, when the
     current one is solved well enough) and ``final`` (the stop test applies only at the
-    final stage); ``notes``, a list the loop reads partial fallbacks from.
+    final stage); ``notes``, a list the loop reads partial fallbacks from;
+    ``correct(eta, lin, zeta, gamma, trial, xi) -> curve or None``, a second-order
+    correction of the rejected trial ``trial = P(xi)`` (``xi`` None: ``eta + gamma
+    zeta``; else the previous correction), None when there is none.
     """
 
     def cost(self, eta) -> float:
