@@ -246,10 +246,14 @@ class Barrier:
     @staticmethod
     def _gauss_newton(cX, cU, g2, Q, S, R):
         """Add ``sum_i g2_i grad c_i grad c_i^T`` (per stage) to the blocks ``Q, S, R``."""
+        steps = np.flatnonzero(np.any(g2 != 0, axis=1))  # most rows are beyond their scale
+        if not steps.size:
+            return
+        cX, cU, g2 = cX[steps], cU[steps], g2[steps]
         gX, gU = np.swapaxes(cX * g2[:, :, None], 1, 2), np.swapaxes(cU * g2[:, :, None], 1, 2)
-        Q += gX @ cX
-        S += gX @ cU
-        R += gU @ cU
+        Q[steps] += gX @ cX
+        S[steps] += gX @ cU
+        R[steps] += gU @ cU
 
     def _first_terms(self, eta, lin) -> dict:
         """Gradients and Gauss-Newton blocks of :meth:`terms` (and each row's ``d B / d c``
@@ -312,6 +316,66 @@ class Barrier:
             e = c.scale * (np.where(ok, xt, 0.0) - np.where(ok, x, 0.0)) - gamma * step
             out.append(np.where(ok, np.minimum(e, 0.0), 0.0))
         return out
+
+    def predicted(self, eta, lin, zeta) -> list:
+        """Per constraint object (N, m): the scaled rows' first-order prediction along
+        the tangent vector ``zeta = (dX, dU)``, ``y = (c + grad c . zeta) / s``
+        (docs/constraints.md, eq. 4.3); ``inf`` where unconstrained."""
+        first = self.terms(eta, lin)
+        dX, dU = zeta
+        out = []
+        for c, x, (cX, cU) in zip(self.constraints, first["_scaled"], first["_jacobians"]):
+            step = (cX @ dX[:-1, :, None] + cU @ dU[:, :, None])[:, :, 0] / c.scale
+            out.append(np.where(np.isfinite(x), x + step, np.inf))
+        return out
+
+    def linearized_value(self, ys) -> float:
+        """``eps dt sum beta_0(y)`` of predicted rows ``ys`` (:meth:`predicted`): the
+        exact barrier of the linearized constraints (``inf`` when a row is not strictly
+        positive)."""
+        total = 0.0
+        for y in ys:
+            y = y[np.isfinite(y)]
+            if y.size and y.min() <= 0:
+                return np.inf
+            total += float(np.sum(_relaxed_log(y)[0]))
+        return self.epsilon * self.dt * total
+
+    def linearized_terms(self, eta, lin, ys, zeta=None, blocks=True, gradient=False):
+        """Gradient and Gauss-Newton blocks, in the tangent space at ``eta``, of the
+        quadratic model about ``zeta`` of the linearized barrier
+        :meth:`linearized_value` (docs/constraints.md, eq. 4.4), written for the *total*
+        tangent vector: ``sum_i (g1_i - g2_i grad c_i . zeta) grad c_i`` and
+        ``sum_i g2_i grad c_i grad c_i^T`` with ``g1 = eps dt b'(y) / s``,
+        ``g2 = eps dt b''(y) / s^2`` at the prediction ``ys`` of ``zeta``
+        (``zeta`` None: the gradient itself, ``sum_i g1_i grad c_i``). Returns
+        ``(a, b, Q, S, R)``, or ``(a, b)`` without ``blocks``; with ``gradient`` also the
+        gradient itself ``(a0, b0)`` appended."""
+        first = self.terms(eta, lin)
+        nx, N, nU = eta.X.shape[1], len(eta.U), eta.U.shape[1]
+        a, b = np.zeros((N, nx)), np.zeros((N, nU))
+        a0, b0 = (np.zeros((N, nx)), np.zeros((N, nU))) if gradient else (None, None)
+        Q, S, R = np.zeros((N, nx, nx)), np.zeros((N, nx, nU)), np.zeros((N, nU, nU))
+        w = self.epsilon * self.dt
+        for c, y, (cX, cU) in zip(self.constraints, ys, first["_jacobians"]):
+            active = np.isfinite(y)
+            _, d1, d2 = _relaxed_log(np.where(active, y, 1.0))
+            g1 = np.where(active, w * d1 / c.scale, 0.0)
+            g2 = np.where(active, w * d2 / c.scale ** 2, 0.0)
+            if zeta is None:
+                shifted = g1
+            else:
+                step = (cX @ zeta[0][:-1, :, None] + cU @ zeta[1][:, :, None])[:, :, 0]
+                shifted = g1 - g2 * step
+            a += (shifted[:, None, :] @ cX)[:, 0]
+            b += (shifted[:, None, :] @ cU)[:, 0]
+            if gradient:
+                a0 += (g1[:, None, :] @ cX)[:, 0]
+                b0 += (g1[:, None, :] @ cU)[:, 0]
+            if blocks:
+                self._gauss_newton(cX, cU, g2, Q, S, R)
+        out = (a, b, Q, S, R) if blocks else (a, b)
+        return out + (a0, b0) if gradient else out
 
     def correction_gradient(self, eta, lin, trial, zeta, gamma, exact=False):
         """The linear term of a second-order correction (docs/constraints.md, eq. 4.2):

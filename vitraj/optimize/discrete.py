@@ -193,7 +193,8 @@ class DiscreteProblem:
             if first_error is not None:
                 self.notes.append(f"newton: {first_error}; " + ("barrier curvature regularized; " if regularized else "")
                                   + f"dynamics curvature scaled by {theta:g}")
-            dX, dU = sol["dX"], sol["dU"]
+            zeta = self._interior(eta, lin, (sol["dX"], sol["dU"]), (fXX, fXU, fUU), theta)
+            dX, dU = zeta
             dgz = float(np.einsum("ni,ni->", a, dX[:-1]) + np.einsum("ni,ni->", b, dU) + rN @ dX[-1])
             return (dX, dU), dgz
         else:
@@ -201,8 +202,130 @@ class DiscreteProblem:
         sol = riccati(A, B, Q, R, P, S=S, a=a, b=b, r_N=rN)
         self._model = (A, B, Q, S, R, P, None, 1.0, False)
         dX, dU = sol["dX"], sol["dU"]
+        if method == "quasi-newton":
+            dX, dU = self._interior(eta, lin, (dX, dU), None, 1.0)
         dgz = float(np.einsum("ni,ni->", a, dX[:-1]) + np.einsum("ni,ni->", b, dU) + rN @ dX[-1])
         return (dX, dU), dgz
+
+    def tracking_model(self, eta, curvature=None, theta=1.0):
+        """The quadratic model of the tracking cost on the tangent space at ``eta``,
+        ``m(d) = Dh.d + ½ d.H d`` with ``H`` the cost's Hessian blocks plus ``theta``
+        times ``curvature = (fXX, fXU, fUU)`` (Newton's terms, as in the LQ problem of
+        :meth:`descent`; no barrier). Returns ``(model, (Q, S, R, P))``: ``model(d)``
+        gives ``(m(d), (Hx, Hu, HN))``, the value and the Hessian applied to ``d =
+        (dX, dU)`` per stage and at the end; the blocks are the cost's (``S`` may be
+        None)."""
+        a_t, b_t, rN = self.cost_fn.gradients(eta.X, eta.U)
+        Q, S, R, P = self.cost_fn.hessians(eta.X, eta.U)
+        N = len(eta.U)
+        Q = np.asarray(Q, float)
+        Q = Q[:N] if Q.ndim == 3 else Q
+        R, P = np.asarray(R, float), np.asarray(P, float)
+        S = None if S is None else np.asarray(S, float)
+        nx, nU = self.system.nx, self.system.nU
+        Qs, Rs = np.broadcast_to(Q, (N, nx, nx)), np.broadcast_to(R, (N, nU, nU))
+        Ss = None if S is None else np.broadcast_to(S, (N, nx, nU))
+
+        def model(d):
+            dX, dU = d
+            dx, du = dX[:-1], dU
+            hx = np.einsum("kij,kj->ki", Qs, dx)
+            hu = np.einsum("kij,kj->ki", Rs, du)
+            if Ss is not None:
+                hx += np.einsum("kij,kj->ki", Ss, du)
+                hu += np.einsum("kji,kj->ki", Ss, dx)
+            if curvature is not None:
+                fXX, fXU, fUU = curvature
+                hx += theta * (np.einsum("kij,kj->ki", fXX[:N], dx) + np.einsum("kij,kj->ki", fXU, du))
+                hu += theta * (np.einsum("kji,kj->ki", fXU, dx) + np.einsum("kij,kj->ki", fUU, du))
+            hN = P @ dX[-1]
+            lin_part = np.einsum("ki,ki->", a_t, dx) + np.einsum("ki,ki->", b_t, du) + rN @ dX[-1]
+            quad = np.einsum("ki,ki->", hx, dx) + np.einsum("ki,ki->", hu, du) + dX[-1] @ hN
+            return float(lin_part + 0.5 * quad), (hx, hu, hN)
+
+        return model, (Q, S, R, P)
+
+    #: most inner iterations on the linearized barrier per descent direction (0: none)
+    interior_iterations = 6
+    #: per-row fraction-to-the-boundary rule of those inner iterations
+    interior_fraction = 0.99
+
+    def _interior(self, eta, lin, zeta, curvature, theta):
+        """The descent direction kept inside the linearized constraints
+        (docs/constraints.md §4, eqs. 4.3-4.5). When the model's minimizer ``zeta``
+        would take a constraint row, to first order, below the floor the line search
+        accepts (:meth:`acceptable`), a few Newton iterations on the convex model
+        ``m(d) + eps dt sum b(y(d))``, the tracking model ``m`` (with the dynamics'
+        curvature scaled by ``theta``) plus the exact barrier of the linearized rows
+        ``y(d) = (c + grad c . d) / s``, each a Riccati solve, from ``d = 0`` with a
+        fraction-to-the-boundary rule on ``y`` and Armijo backtracking on the model,
+        bend it along the boundary. Returns ``zeta`` unchanged without the exact
+        barrier, when no row crosses the floor, or when the model is not positive
+        definite."""
+        bar = self.barrier
+        if bar is None or bar.delta > 0 or self.interior_iterations <= 0:
+            return zeta
+        x = bar.terms(eta, lin)["_scaled"]
+        m0 = bar.min_scaled(eta)
+        floor = self.boundary_fraction * getattr(bar, "boundary_relax", 1.0) * m0
+        if not np.isfinite(m0) or m0 <= 0:
+            return zeta
+
+        def max_step(y_from, y_to):
+            alpha = 1.0
+            for yf, yt in zip(y_from, y_to):
+                ok = np.isfinite(yf)
+                lower = np.maximum((1.0 - self.interior_fraction) * yf, floor)
+                down = ok & (yt < lower)
+                if down.any():
+                    alpha = min(alpha, float(np.min((yf[down] - lower[down]) / (yf[down] - yt[down]))))
+            return max(alpha, 0.0)
+
+        if max_step(x, bar.predicted(eta, lin, zeta)) >= 1.0:
+            return zeta
+        a_t, b_t, rN = self.cost_fn.gradients(eta.X, eta.U)
+        model, (Q, S, R, P) = self.tracking_model(eta, curvature, theta)
+
+        def dot(g, d):
+            return float(np.einsum("ki,ki->", g[0], d[0][:-1]) + np.einsum("ki,ki->", g[1], d[1]) + g[2] @ d[0][-1])
+
+        d = (np.zeros_like(zeta[0]), np.zeros_like(zeta[1]))
+        y, phi = x, bar.linearized_value(x)
+        full, moved = zeta, False
+        first = bar.terms(eta, lin)
+        hv = (np.zeros_like(a_t), np.zeros_like(b_t), np.zeros_like(rN))  # H d at d = 0
+        g_bar = (first["a"], first["b"])  # the barrier's gradient at d = 0: its own
+        for _ in range(self.interior_iterations):
+            delta = (full[0] - d[0], full[1] - d[1])
+            alpha = max_step(y, bar.predicted(eta, lin, full))
+            if alpha <= 0:
+                break
+            # slope of the model along delta at d: tracking gradient + H d + barrier gradient
+            slope = dot((a_t + hv[0] + g_bar[0], b_t + hv[1] + g_bar[1], rN + hv[2]), delta)
+            if not slope < 0:
+                break
+            while alpha > 1e-8:
+                trial = (d[0] + alpha * delta[0], d[1] + alpha * delta[1])
+                y_trial = bar.predicted(eta, lin, trial)
+                m_trial, hv_trial = model(trial)
+                phi_trial = m_trial + bar.linearized_value(y_trial)
+                if phi_trial <= phi + 1e-4 * alpha * slope:
+                    break
+                alpha *= 0.5
+            else:
+                break
+            d, y, phi, hv, moved = trial, y_trial, phi_trial, hv_trial, True
+            ga, gb, bQ, bS, bR, *g_bar = bar.linearized_terms(eta, lin, y, d, gradient=True)
+            try:
+                sol = riccati(lin.A, lin.B, Q + bQ, R + bR, P, S=bS if S is None else S + bS, a=a_t + ga, b=b_t + gb,
+                              r_N=rN, curvature=curvature, theta=theta)
+            except NotPositiveDefiniteError:
+                break
+            full = (sol["dX"], sol["dU"])
+        if not moved:
+            return zeta
+        self.notes.append("kept inside the linearized constraints")
+        return d
 
     #: correct a rejected full step to second order before backtracking (docs/constraints.md §4)
     second_order_correction = True
