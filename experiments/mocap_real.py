@@ -18,7 +18,7 @@ this script
 and prints a table and writes experiments/results/mocap_real.json.
 
     python experiments/mocap_real.py                       # both clips, the defaults
-    python experiments/mocap_real.py --clip walk --max-iter 60 --min-tension 0 --initial held
+    python experiments/mocap_real.py --clip walk --max-iter 60 --min-tension 0 --initial desired
     python experiments/mocap_real.py --retarget-only       # steps 1-2 (seconds, not minutes)
 
 Spans: louise 15-18 s (a high-knee march in place, after her turn; of the starts tried,
@@ -65,7 +65,13 @@ DEFAULT_OPTIONS = {
     "min_tension": 0.1,             # N: every string pulls at least this (a constraint, vitraj.optimize.barrier)
     "body_string_acceleration_weight": 1.0,    # head, back and knee strings (per (m/s^2)^2)
     "hand_string_acceleration_weight": 1e-2,
-    "initial": "desired",           # initial trajectory: strings moving as desired ("desired") or held ("held")
+    # initial trajectory: the strings held where the start holds them ("held", the seed
+    # paper's and the CLI's), or moving as desired ("desired"). Held measured better with
+    # the constrained optimizer (one run each, 60 iterations): louise converges in 44
+    # iterations (cost 115.813) against 52 (117.606); walk is at cost 206.9 after 40
+    # iterations against 369.8 -- a moving start violates the tension floor and spends its
+    # first iterations in the barrier's feasibility phase.
+    "initial": "held",
 }
 
 
@@ -148,6 +154,7 @@ def run_clip(model, name, spec, *, margin, options, follow=False, weight_scale=1
         "iterations": res.iterations, "converged": bool(res.converged), "message": res.message,
         "methods": [h.method for h in res.history], "initial_cost": float(cost.value(eta0.X, eta0.U)),
         "final_cost": float(res.cost), "time_s": float(res.total_time),
+        "barrier_stages": [st.as_dict() for st in getattr(res, "stages", None) or []],
         "rms_tracking_error": float(np.sqrt(np.mean(err ** 2))),
         "rms_tracking_error_by_config": {str(n): float(np.sqrt(np.mean(e ** 2))) for n, e in zip(names, err.T)},
         "strings": strings, "min_tension_N": min(s["min_tension_N"] for s in strings.values()),
