@@ -515,7 +515,7 @@ class Continuation:
             return None
         self._close(eta, g, it)
         eps = max(self.epsilon_final, b.epsilon * self.shrink)
-        b.boundary_relax = eps / b.epsilon  # the fraction rule's first step may follow the path
+        b.boundary_relax = eps / b.epsilon  # the fraction rule lets this stage follow the path
         b.epsilon = eps
         return f"barrier: eps {b.epsilon:g}"
 

@@ -96,15 +96,13 @@ class DiscreteProblem:
         """A line-search trial is acceptable unless, with the exact barrier, it moves a
         constraint closer to its bound than :attr:`boundary_fraction` of the smallest
         constraint value of ``eta`` (an interior method's fraction-to-the-boundary rule:
-        steps do not jam against the boundary)."""
+        steps do not jam against the boundary), times the barrier's ``boundary_relax``
+        (the factor by which ``eps`` last shrank: over a stage the central path moves
+        the active rows that much closer; docs/constraints.md §4)."""
         if self.barrier is None or self.barrier.delta > 0:
             return True
-        # right after eps shrinks, the central path itself moves that much closer
         relax = getattr(self.barrier, "boundary_relax", 1.0)
-        ok = self.barrier.min_scaled(trial) >= self.boundary_fraction * relax * self.barrier.min_scaled(eta)
-        if ok:
-            self.barrier.boundary_relax = 1.0
-        return ok
+        return self.barrier.min_scaled(trial) >= self.boundary_fraction * relax * self.barrier.min_scaled(eta)
 
     def tracking_cost(self, eta: DiscreteTrajectory) -> float:
         """The tracking cost alone (without the barrier)."""
