@@ -13,7 +13,7 @@ and compares ``J(0)`` with the continuous optimum of the same file, an independe
 reference (for the constrained variant the continuous method holds the constraints at
 its quadrature nodes: docs/continuous.md, section 9).
 
-    python experiments/sweep_dt.py [--workers N] [--out DIR]
+    python experiments/sweep_dt.py [--workers N] [--out DIR] [--resume]
 
 Writes ``experiments/results/sweep_dt.json`` (and the sweep directory, by default
 ``out/sweep/waving_arm_dt``).
@@ -69,8 +69,11 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--out", default=str(ROOT / "out" / "sweep" / "waving_arm_dt"))
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the cases a previous run of --out finished (default: run every case again, so "
+                         "that the results are the current code's)")
     args = ap.parse_args()
-    outcome = run_sweep(load_sweep(SWEEP), args.out, workers=args.workers, say=print)
+    outcome = run_sweep(load_sweep(SWEEP), args.out, workers=args.workers, say=print, force=not args.resume)
     result = analyse(outcome.rows)
     for variant, v in result.items():
         print(f"\n{variant}: observed order {v['order']:.2f}, extrapolated J(0) = {v['limit']:.3f}"

@@ -44,8 +44,8 @@ def test_readme_example_runs(tmp_path, monkeypatch, capsys):
     for key, value in result.arrays.items():
         np.testing.assert_array_equal(again.arrays[key], value, err_msg=key)
     assert again.meta["final_cost"] == result.cost and again.problem is None  # not made from a problem file
-    # the default problem file: the README's default run (30 iterations, cost 170.5)
-    assert default.converged and default.meta["iterations"] == 30
+    # the default problem file: the README's default run (29 iterations, cost 170.5)
+    assert default.converged and default.meta["iterations"] == 29
     assert default.cost == pytest.approx(170.45, abs=0.01)
     assert default.meta["problem"]["name"] == "waving_arm"
 

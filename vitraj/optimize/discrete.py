@@ -251,15 +251,16 @@ class DiscreteProblem:
     def _interior(self, eta, lin, zeta, curvature, theta):
         """The descent direction kept inside the linearized constraints
         (docs/constraints.md §4, eqs. 4.3-4.5). When the model's minimizer ``zeta``
-        would take a constraint row, to first order, below the floor the line search
-        accepts (:meth:`acceptable`), a few Newton iterations on the convex model
+        would take a constraint row, to first order, out of the feasible set
+        (``c + grad c . zeta <= 0``), a few Newton iterations on the convex model
         ``m(d) + eps dt sum b(y(d))``, the tracking model ``m`` (with the dynamics'
         curvature scaled by ``theta``) plus the exact barrier of the linearized rows
         ``y(d) = (c + grad c . d) / s``, each a Riccati solve, from ``d = 0`` with a
         fraction-to-the-boundary rule on ``y`` and Armijo backtracking on the model,
-        bend it along the boundary. Returns ``zeta`` unchanged without the exact
-        barrier, when no row crosses the floor, or when the model is not positive
-        definite."""
+        bend it along the boundary, each step keeping the rows above the floor the
+        line search accepts (:meth:`acceptable`). Returns ``zeta`` unchanged without
+        the exact barrier, when no row would leave the set, or when the model is not
+        positive definite."""
         bar = self.barrier
         if bar is None or bar.delta > 0 or self.interior_iterations <= 0:
             return zeta
@@ -279,7 +280,10 @@ class DiscreteProblem:
                     alpha = min(alpha, float(np.min((yf[down] - lower[down]) / (yf[down] - yt[down]))))
             return max(alpha, 0.0)
 
-        if max_step(x, bar.predicted(eta, lin, zeta)) >= 1.0:
+        # only a direction that leaves the feasible set to first order is bent (one that
+        # merely comes near the boundary is left to the line search: measured cheaper
+        # and no worse, docs/constraints.md §4)
+        if min(float(y[np.isfinite(y)].min(initial=np.inf)) for y in bar.predicted(eta, lin, zeta)) > 0:
             return zeta
         a_t, b_t, rN = self.cost_fn.gradients(eta.X, eta.U)
         model, (Q, S, R, P) = self.tracking_model(eta, curvature, theta)
