@@ -93,6 +93,15 @@ def test_four_cases_on_a_local_cluster(tmp_path, capsys):
     stamp = (out / "cases" / sweep.cases[0].dirname / "result.json").stat().st_mtime_ns
     assert main(["sweep", str(path), "--out", str(out), "-q"]) == 0
     assert (out / "cases" / sweep.cases[0].dirname / "result.json").stat().st_mtime_ns == stamp
+    # a case finished by another vitraj version is run again, the others are kept
+    other = out / "cases" / sweep.cases[1].dirname / "result.json"
+    meta = json.loads(other.read_text())
+    other.write_text(json.dumps({**meta, "version": "0.0.1-older"}))
+    capsys.readouterr()
+    assert main(["sweep", str(path), "--out", str(out)]) == 0
+    assert "4 cases, 3 finished already" in capsys.readouterr().out
+    assert json.loads(other.read_text())["version"] == vitraj.__version__
+    assert (out / "cases" / sweep.cases[0].dirname / "result.json").stat().st_mtime_ns == stamp
     assert main(["sweep", str(path), "--out", str(out), "--workers", "2", "--force"]) == 0
     assert "4 cases, 4 finished already (rerun" not in capsys.readouterr().out
     assert (out / "cases" / sweep.cases[0].dirname / "result.json").stat().st_mtime_ns != stamp

@@ -397,11 +397,16 @@ def _check_out(out: Path, sweep: Sweep) -> None:
 
 
 def _finished(case: Case, out: Path) -> bool:
+    """The case's result is there, made from the same problem by this vitraj version (a
+    result of another version is not the current code's, so the case is run again)."""
+    from . import __version__
+
     meta = out / "cases" / case.dirname / "result.json"
     try:
-        return json.loads(meta.read_text()).get("problem_hash") == case.key
+        data = json.loads(meta.read_text())
     except (OSError, ValueError):
         return False
+    return isinstance(data, dict) and data.get("problem_hash") == case.key and data.get("version") == __version__
 
 
 @dataclass
