@@ -193,3 +193,21 @@ def test_second_order_correction_matches_its_definition():
     assert bar.min_scaled(corrected) > 0.5 * bar.min_scaled(eta0) and problem.cost(corrected) < g0 + 1e-4 * 0.1 * dgz
     problem.second_order_correction = False
     assert problem.correct(eta0, lin, zeta, 0.1, along(0.1)) is None
+
+
+def test_gauss_newton_blocks_of_constant_rows_match_the_batched_products():
+    """The shortcut for rows that are the same at every step (linear limits, given as a
+    zero-stride broadcast) gives the blocks the per-step products give."""
+    from vitraj.optimize.barrier import Barrier
+
+    rng = np.random.default_rng(0)
+    N, m, nx, nu = 50, 6, 8, 2
+    cx, cu = rng.standard_normal((m, nx)), rng.standard_normal((m, nu))
+    g2 = rng.random((N, m)) * (rng.random((N, m)) > 0.5)
+    fast = [np.zeros((N, nx, nx)), np.zeros((N, nx, nu)), np.zeros((N, nu, nu))]
+    Barrier._gauss_newton(np.broadcast_to(cx, (N, m, nx)), np.broadcast_to(cu, (N, m, nu)), g2, *fast)
+    assert np.broadcast_to(cx, (N, m, nx)).strides[0] == 0  # the shortcut's case
+    for k in range(N):
+        w = g2[k]
+        for got, (a, b) in zip(fast, ((cx, cx), (cx, cu), (cu, cu))):
+            np.testing.assert_allclose(got[k], (a.T * w) @ b, rtol=0, atol=1e-12)

@@ -85,6 +85,21 @@ def beta(x, delta):
             np.where(inside, d2, b2))
 
 
+def _rows_times(J, v):
+    """Per step ``J_k v_k``: ``J`` (N, m, n) (a zero-stride broadcast when the rows are
+    the same at every step), ``v`` (N, n); returns (N, m)."""
+    if J.strides[0] == 0:
+        return v @ J[0].T
+    return (J @ v[:, :, None])[:, :, 0]
+
+
+def _weights_times(w, J):
+    """Per step ``w_k^T J_k``: ``w`` (N, m), ``J`` (N, m, n); returns (N, n)."""
+    if J.strides[0] == 0:
+        return w @ J[0]
+    return (w[:, None, :] @ J)[:, 0]
+
+
 class Barrier:
     """The barrier term ``B`` of eq. (2) over a list of constraint objects.
 
@@ -249,7 +264,17 @@ class Barrier:
         steps = np.flatnonzero(np.any(g2 != 0, axis=1))  # most rows are beyond their scale
         if not steps.size:
             return
-        cX, cU, g2 = cX[steps], cU[steps], g2[steps]
+        g2 = g2[steps]
+        if cX.strides[0] == 0 and cU.strides[0] == 0:
+            # the same rows at every step (linear limits): one product with the rows' outer
+            # products instead of a batch of small ones
+            cx, cu = cX[0], cU[0]
+            nx, nu = cx.shape[1], cu.shape[1]
+            Q[steps] += (g2 @ np.einsum("mi,mj->mij", cx, cx).reshape(len(cx), -1)).reshape(-1, nx, nx)
+            S[steps] += (g2 @ np.einsum("mi,mj->mij", cx, cu).reshape(len(cx), -1)).reshape(-1, nx, nu)
+            R[steps] += (g2 @ np.einsum("mi,mj->mij", cu, cu).reshape(len(cu), -1)).reshape(-1, nu, nu)
+            return
+        cX, cU = cX[steps], cU[steps]
         gX, gU = np.swapaxes(cX * g2[:, :, None], 1, 2), np.swapaxes(cU * g2[:, :, None], 1, 2)
         Q[steps] += gX @ cX
         S[steps] += gX @ cU
@@ -276,8 +301,8 @@ class Barrier:
                 d2 = self.duals[i] / (self.epsilon * np.where(active, x, 1.0))
             g2 = np.where(active, w * d2 / c.scale ** 2, 0.0)     # d2 B / d c2
             cX, cU = c.jacobians(eta, lin)
-            a += (g1[:, None, :] @ cX)[:, 0]
-            b += (g1[:, None, :] @ cU)[:, 0]
+            a += _weights_times(g1, cX)
+            b += _weights_times(g1, cU)
             self._gauss_newton(cX, cU, g2, Q, S, R)
             g1s.append(g1)
             g2s.append(g2)
@@ -312,7 +337,7 @@ class Barrier:
         out = []
         for c, x, xt, (cX, cU) in zip(self.constraints, first["_scaled"], self.scaled(trial), first["_jacobians"]):
             ok = np.isfinite(x) & np.isfinite(xt)
-            step = (cX @ dX[:-1, :, None] + cU @ dU[:, :, None])[:, :, 0]
+            step = _rows_times(cX, dX[:-1]) + _rows_times(cU, dU)
             e = c.scale * (np.where(ok, xt, 0.0) - np.where(ok, x, 0.0)) - gamma * step
             out.append(np.where(ok, np.minimum(e, 0.0), 0.0))
         return out
@@ -325,7 +350,7 @@ class Barrier:
         dX, dU = zeta
         out = []
         for c, x, (cX, cU) in zip(self.constraints, first["_scaled"], first["_jacobians"]):
-            step = (cX @ dX[:-1, :, None] + cU @ dU[:, :, None])[:, :, 0] / c.scale
+            step = (_rows_times(cX, dX[:-1]) + _rows_times(cU, dU)) / c.scale
             out.append(np.where(np.isfinite(x), x + step, np.inf))
         return out
 
@@ -365,13 +390,13 @@ class Barrier:
             if zeta is None:
                 shifted = g1
             else:
-                step = (cX @ zeta[0][:-1, :, None] + cU @ zeta[1][:, :, None])[:, :, 0]
+                step = _rows_times(cX, zeta[0][:-1]) + _rows_times(cU, zeta[1])
                 shifted = g1 - g2 * step
-            a += (shifted[:, None, :] @ cX)[:, 0]
-            b += (shifted[:, None, :] @ cU)[:, 0]
+            a += _weights_times(shifted, cX)
+            b += _weights_times(shifted, cU)
             if gradient:
-                a0 += (g1[:, None, :] @ cX)[:, 0]
-                b0 += (g1[:, None, :] @ cU)[:, 0]
+                a0 += _weights_times(g1, cX)
+                b0 += _weights_times(g1, cU)
             if blocks:
                 self._gauss_newton(cX, cU, g2, Q, S, R)
         out = (a, b, Q, S, R) if blocks else (a, b)
@@ -394,8 +419,8 @@ class Barrier:
             if not we.any():
                 continue
             worst = min(worst, float((e[we != 0] / np.broadcast_to(c.scale, e.shape)[we != 0]).min()))
-            a += np.einsum("km,kmn->kn", we, cX)
-            b += np.einsum("km,kmn->kn", we, cU)
+            a += _weights_times(we, cX)
+            b += _weights_times(we, cU)
         return None if worst == 0.0 else (a, b, worst)
 
 

@@ -220,18 +220,20 @@ class DiscreteProblem:
         Q = Q[:N] if Q.ndim == 3 else Q
         R, P = np.asarray(R, float), np.asarray(P, float)
         S = None if S is None else np.asarray(S, float)
-        nx, nU = self.system.nx, self.system.nU
-        Qs, Rs = np.broadcast_to(Q, (N, nx, nx)), np.broadcast_to(R, (N, nU, nU))
-        Ss = None if S is None else np.broadcast_to(S, (N, nx, nU))
+        def times(M, v, transpose=False):
+            """Per stage ``M_k v_k`` (``M_k^T v_k``), ``M`` one block or a stack."""
+            if M.ndim == 2:
+                return v @ (M if transpose else M.T)
+            return np.einsum("kji,kj->ki" if transpose else "kij,kj->ki", M, v)
 
         def model(d):
             dX, dU = d
             dx, du = dX[:-1], dU
-            hx = np.einsum("kij,kj->ki", Qs, dx)
-            hu = np.einsum("kij,kj->ki", Rs, du)
-            if Ss is not None:
-                hx += np.einsum("kij,kj->ki", Ss, du)
-                hu += np.einsum("kji,kj->ki", Ss, dx)
+            hx = times(Q, dx)
+            hu = times(R, du)
+            if S is not None:
+                hx += times(S, du)
+                hu += times(S, dx, transpose=True)
             if curvature is not None:
                 fXX, fXU, fUU = curvature
                 hx += theta * (np.einsum("kij,kj->ki", fXX[:N], dx) + np.einsum("kij,kj->ki", fXU, du))
