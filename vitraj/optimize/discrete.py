@@ -34,6 +34,14 @@ from .cost import TrackingCost, _weights
 from .pronto import ProjectionFailure, optimize
 
 
+def _pairing(g, d) -> float:
+    """``sum_k (g_x,k . dX_k + g_u,k . dU_k) + g_N . dX_N`` for per-stage gradients
+    ``g = (g_x (N, nx), g_u (N, nU), g_N (nx,))`` and a tangent vector ``d = (dX, dU)``
+    (e.g. ``Dg.zeta``)."""
+    (gx, gu, gN), (dX, dU) = g, d
+    return float(np.einsum("ni,ni->", gx, dX[:-1]) + np.einsum("ni,ni->", gu, dU) + gN @ dX[-1])
+
+
 class DiscreteProjectionFailure(ProjectionFailure, ConvergenceError):
     """The midpoint VI failed on a step of a projected curve (both a
     :class:`~vitraj.optimize.pronto.ProjectionFailure` and the integrator's
@@ -193,7 +201,7 @@ class DiscreteProblem:
                                   + f"dynamics curvature scaled by {theta:g}")
             zeta = self._interior(eta, lin, (sol["dX"], sol["dU"]), (fXX, fXU, fUU), theta)
             dX, dU = zeta
-            dgz = float(np.einsum("ni,ni->", a, dX[:-1]) + np.einsum("ni,ni->", b, dU) + rN @ dX[-1])
+            dgz = _pairing((a, b, rN), (dX, dU))
             return (dX, dU), dgz
         else:
             raise ValueError(f"unknown descent method {method!r}")
@@ -202,7 +210,7 @@ class DiscreteProblem:
         dX, dU = sol["dX"], sol["dU"]
         if method == "quasi-newton":
             dX, dU = self._interior(eta, lin, (dX, dU), None, 1.0)
-        dgz = float(np.einsum("ni,ni->", a, dX[:-1]) + np.einsum("ni,ni->", b, dU) + rN @ dX[-1])
+        dgz = _pairing((a, b, rN), (dX, dU))
         return (dX, dU), dgz
 
     def tracking_model(self, eta, curvature=None, theta=1.0):
@@ -220,6 +228,7 @@ class DiscreteProblem:
         Q = Q[:N] if Q.ndim == 3 else Q
         R, P = np.asarray(R, float), np.asarray(P, float)
         S = None if S is None else np.asarray(S, float)
+
         def times(M, v, transpose=False):
             """Per stage ``M_k v_k`` (``M_k^T v_k``), ``M`` one block or a stack."""
             if M.ndim == 2:
@@ -266,11 +275,12 @@ class DiscreteProblem:
         bar = self.barrier
         if bar is None or bar.delta > 0 or self.interior_iterations <= 0:
             return zeta
-        x = bar.terms(eta, lin)["_scaled"]
         m0 = bar.min_scaled(eta)
-        floor = self.boundary_fraction * getattr(bar, "boundary_relax", 1.0) * m0
         if not np.isfinite(m0) or m0 <= 0:
             return zeta
+        first = bar.terms(eta, lin)
+        x = first["_scaled"]
+        floor = self.boundary_fraction * getattr(bar, "boundary_relax", 1.0) * m0
 
         def max_step(y_from, y_to):
             alpha = 1.0
@@ -290,13 +300,9 @@ class DiscreteProblem:
         a_t, b_t, rN = self.cost_fn.gradients(eta.X, eta.U)
         model, (Q, S, R, P) = self.tracking_model(eta, curvature, theta)
 
-        def dot(g, d):
-            return float(np.einsum("ki,ki->", g[0], d[0][:-1]) + np.einsum("ki,ki->", g[1], d[1]) + g[2] @ d[0][-1])
-
         d = (np.zeros_like(zeta[0]), np.zeros_like(zeta[1]))
         y, phi = x, bar.linearized_value(x)
         full, moved = zeta, False
-        first = bar.terms(eta, lin)
         hv = (np.zeros_like(a_t), np.zeros_like(b_t), np.zeros_like(rN))  # H d at d = 0
         g_bar = (first["a"], first["b"])  # the barrier's gradient at d = 0: its own
         for _ in range(self.interior_iterations):
@@ -305,7 +311,7 @@ class DiscreteProblem:
             if alpha <= 0:
                 break
             # slope of the model along delta at d: tracking gradient + H d + barrier gradient
-            slope = dot((a_t + hv[0] + g_bar[0], b_t + hv[1] + g_bar[1], rN + hv[2]), delta)
+            slope = _pairing((a_t + hv[0] + g_bar[0], b_t + hv[1] + g_bar[1], rN + hv[2]), delta)
             if not slope < 0:
                 break
             while alpha > 1e-8:
