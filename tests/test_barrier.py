@@ -211,3 +211,29 @@ def test_gauss_newton_blocks_of_constant_rows_match_the_batched_products():
         w = g2[k]
         for got, (a, b) in zip(fast, ((cx, cx), (cx, cu), (cu, cu))):
             np.testing.assert_allclose(got[k], (a.T * w) @ b, rtol=0, atol=1e-12)
+
+
+def test_semidefinite_models_fall_back_to_the_joseph_form():
+    """A quasi-Newton model (no curvature) that the fast Riccati recursion reports
+    indefinite through rounding (a barrier-like problem on which the compiled and the
+    numpy difference forms fail) is solved again in Joseph form and recorded; with
+    Newton's curvature the failure is a real one and is raised."""
+    import types
+
+    from tests.test_control_discrete import _barrier_like_problem
+    from vitraj.control import NotPositiveDefiniteError
+    from vitraj.control.discrete import solve_lq
+    from vitraj.control.fast import riccati
+    from vitraj.optimize.discrete import DiscreteProblem
+
+    A, B, Q, R, a, b, P_N, r_N = _barrier_like_problem(5)
+    with pytest.raises(NotPositiveDefiniteError):
+        riccati(A, B, Q, R, P_N, a=a, b=b, r_N=r_N)
+    holder = types.SimpleNamespace(notes=[])
+    sol = DiscreteProblem._riccati_psd(holder, A, B, Q, R, P_N, a=a, b=b, r_N=r_N)
+    assert holder.notes == ["Riccati in Joseph form (rounding)"]
+    ref = solve_lq(A, B, Q, R, a, b, P_N, r_N, stabilized=True)
+    np.testing.assert_allclose(sol["dU"], ref.dU, rtol=0, atol=1e-12 * np.abs(ref.dU).max())
+    zero = (np.zeros_like(Q), None, np.zeros_like(R))
+    with pytest.raises(NotPositiveDefiniteError):
+        DiscreteProblem._riccati_psd(holder, A, B, Q, R, P_N, a=a, b=b, r_N=r_N, curvature=zero)

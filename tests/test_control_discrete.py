@@ -241,3 +241,98 @@ def test_shape_validation():
         tv_dlqr(A, np.zeros((4, 2, 1)), np.eye(2), np.eye(1), np.eye(2))
     with pytest.raises(ValueError):
         solve_lq(A, B, np.eye(2), np.eye(1), np.zeros((6, 2)), None, np.eye(2), None)
+
+
+def _barrier_like_problem(seed, N=60, nx=4, nu=2, weight=1e12, r=1e-3):
+    """An LQ problem positive semidefinite by construction whose state weights carry
+    rank-one terms ``weight c c^T`` on half of the steps, as a log barrier's curvature
+    near its bound does (1e12 against 1e-3), with a small input weight."""
+    rng = np.random.default_rng(seed)
+    A = np.eye(nx) + 0.1 * rng.standard_normal((N, nx, nx))
+    B = rng.standard_normal((N, nx, nu))
+    Q = np.empty((N, nx, nx))
+    for k in range(N):
+        c = rng.standard_normal(nx)
+        Q[k] = 1e-3 * np.eye(nx) + weight * np.outer(c, c) * (rng.random() < 0.5)
+    R = np.broadcast_to(r * np.eye(nu), (N, nu, nu)).copy()
+    a, b = rng.standard_normal((N, nx)), rng.standard_normal((N, nu))
+    return A, B, Q, R, a, b, 1e-3 * np.eye(nx), np.zeros(nx)
+
+
+def _mp_lq(A, B, Q, R, a, b, P_N, r_N, dps=50):
+    """The optimal value of the affine LQ problem by the textbook Riccati recursion and
+    its forward pass in 50-digit arithmetic (mpmath): the reference where float64
+    cancels."""
+    import mpmath as mp
+
+    mp.mp.dps = dps
+    M = lambda x: mp.matrix(np.asarray(x).tolist())  # noqa: E731
+    N, nx, nu = B.shape
+    P, r = M(P_N), M(r_N.reshape(-1, 1))
+    Ks, Cs = [None] * N, [None] * N
+    for k in range(N - 1, -1, -1):
+        Ak, Bk = M(A[k]), M(B[k])
+        G = M(R[k]) + Bk.T * P * Bk
+        H = Bk.T * P * Ak
+        g = Bk.T * r + M(b[k].reshape(-1, 1))
+        Gi = mp.inverse(G)
+        K, C = Gi * H, Gi * g
+        P = M(Q[k]) + Ak.T * P * Ak - H.T * K
+        r = M(a[k].reshape(-1, 1)) + Ak.T * r - K.T * g
+        Ks[k], Cs[k] = K, C
+    x, J = mp.matrix(nx, 1), mp.mpf(0)
+    for k in range(N):
+        u = -(Ks[k] * x) - Cs[k]
+        J += (x.T * M(Q[k]) * x)[0] / 2 + (u.T * M(R[k]) * u)[0] / 2 + (M(a[k]).T * x)[0] + (M(b[k]).T * u)[0]
+        x = M(A[k]) * x + M(B[k]) * u
+    J += (x.T * M(P_N) * x)[0] / 2 + (M(r_N).T * x)[0]
+    return float(J)
+
+
+def _lq_value(A, B, Q, R, a, b, P_N, r_N, dX, dU):
+    """The LQ cost of ``(dX, dU)`` (½ convention), in float64."""
+    quad = np.einsum("ki,kij,kj->", dX[:-1], Q, dX[:-1]) + np.einsum("ki,kij,kj->", dU, R, dU)
+    return 0.5 * quad + np.einsum("ki,ki->", a, dX[:-1]) + np.einsum("ki,ki->", b, dU) \
+        + 0.5 * dX[-1] @ P_N @ dX[-1] + r_N @ dX[-1]
+
+
+@pytest.mark.parametrize("seed", [5, 8, 14])
+def test_stabilized_riccati_where_rounding_breaks_the_fast_form(seed):
+    """Barrier-sized weights: the difference form ``Q + A'PA - K'GK`` cancels 1e12-sized
+    terms and reports an indefinite Gamma on these seeds (the numpy form fails on
+    all three, asserted; the C one on some); the Joseph form solves them with every
+    P_k positive semidefinite to rounding, a trajectory of the linear dynamics, and at
+    least 95 % of the optimal decrease of the 50-digit recursion (the problem's
+    condition, about 1e15, bounds how close a float64 solution can get)."""
+    A, B, Q, R, a, b, P_N, r_N = _barrier_like_problem(seed)
+    with pytest.raises(NotPositiveDefiniteError):
+        solve_lq(A, B, Q, R, a, b, P_N, r_N)
+    sol = solve_lq(A, B, Q, R, a, b, P_N, r_N, stabilized=True)
+    for P in sol.P:
+        ev = np.linalg.eigvalsh(P)
+        assert ev.min() >= -1e-14 * ev.max()
+    step = np.einsum("kij,kj->ki", A, sol.dX[:-1]) + np.einsum("kij,kj->ki", B, sol.dU)
+    assert np.abs(sol.dX[1:] - step).max() <= 1e-9 * np.abs(sol.dX).max()
+    best = _mp_lq(A, B, Q, R, a, b, P_N, r_N)
+    assert best < 0
+    assert _lq_value(A, B, Q, R, a, b, P_N, r_N, sol.dX, sol.dU) <= 0.95 * best
+    # the compiled solver's stabilized option is this solve
+    from vitraj.control.fast import riccati
+
+    out = riccati(A, B, Q, R, P_N, a=a, b=b, r_N=r_N, stabilized=True)
+    np.testing.assert_allclose(out["dU"], sol.dU, rtol=0, atol=1e-12 * np.abs(sol.dU).max())
+
+
+def test_stabilized_riccati_matches_the_default_form():
+    """On a well-conditioned problem the Joseph form and the default one agree, and
+    both match the dense KKT solve."""
+    rng = np.random.default_rng(3)
+    A, B, Q, R, S, a, b, P_N, r_N = _tv_problem(rng, 25, 4, 2)
+    fast = solve_lq(A, B, Q, R, a, b, P_N, r_N, S=S)
+    stab = solve_lq(A, B, Q, R, a, b, P_N, r_N, S=S, stabilized=True)
+    X, U, _, J = _kkt_reference(A, B, Q, R, S, a, b, P_N, r_N)
+    np.testing.assert_allclose(stab.dU, U, atol=1e-9 * np.abs(U).max())
+    np.testing.assert_allclose(stab.dX, fast.dX, atol=1e-10 * np.abs(X).max())
+    np.testing.assert_allclose(stab.P, fast.P, atol=1e-10 * np.abs(fast.P).max())
+    np.testing.assert_allclose(stab.K, fast.K, atol=1e-10 * np.abs(fast.K).max())
+    assert stab.value == pytest.approx(J, rel=1e-9)

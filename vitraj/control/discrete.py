@@ -220,11 +220,14 @@ def _build_blocks(A, B, Q, R, S, a=None, b=None, affine=False):
     return ws, (Q_, R_, S_, a_, b_)
 
 
-def _riccati_sweep(AB, ABt, W, P_end, nu):
+def _riccati_sweep(AB, ABt, W, P_end, nu, stabilized=False):
     """Backward Riccati recursion on stacked blocks (the hot loop).
 
+    With ``stabilized``, ``P_k`` is formed in Joseph form (see :func:`solve_lq`).
     Returns ``K (N, nu, n)`` and ``P (N+1, n, n)``.
     """
+    if stabilized:
+        return _joseph_sweep(AB, W, P_end, nu)
     N, n, m = AB.shape
     P = np.empty((N + 1, n, n))
     P[N] = 0.5 * (P_end + P_end.T)
@@ -259,6 +262,41 @@ def _riccati_sweep(AB, ABt, W, P_end, nu):
         Pk = Pl[k]
         add(T, T.T, out=Pk)         # symmetrize
         mul(Pk, 0.5, out=Pk)
+    if not (np.isfinite(P[0]).all() and np.isfinite(K[0]).all()):
+        raise np.linalg.LinAlgError("non-finite values in the Riccati recursion")
+    return K, P
+
+
+def _joseph_sweep(AB, W, P_end, nu):
+    """The recursion of :func:`_riccati_sweep` with ``P_k`` in Joseph form,
+    ``P_k = (Ã - B̃K)ᵀ P_{k+1} (Ã - B̃K) + [I; -K]ᵀ W_k [I; -K]``: a sum of two
+    congruences, positive semidefinite whenever ``P_{k+1}`` and ``W_k`` are, where the
+    difference ``Q + AᵀPA - KᵀΓK`` of the fast form cancels large terms (docs/riccati.md,
+    "Rounding")."""
+    N, n, m = AB.shape
+    P = np.empty((N + 1, n, n))
+    P[N] = 0.5 * (P_end + P_end.T)
+    K = np.empty((N, nu, n))
+    IK = np.zeros((m, n))
+    IK[:n] = np.eye(n)
+    for k in range(N - 1, -1, -1):
+        ABk, Pn = AB[k], P[k + 1]
+        M = ABk.T @ Pn @ ABk + W[k]
+        Muu = 0.5 * (M[n:, n:] + M[n:, n:].T)
+        L, info = dpotrf(Muu, 1, 0)
+        if info != 0:
+            ev = _min_eig(Muu)
+            if ev != ev:
+                raise np.linalg.LinAlgError(f"non-finite values in the Riccati recursion at step k={k}")
+            raise NotPositiveDefiniteError(
+                f"Gamma_k = R_k + B_k^T P_(k+1) B_k is not positive definite at "
+                f"step k={k} (smallest eigenvalue {ev:.6g})", k=k, min_eig=ev)
+        Kk, _ = dpotrs(L, M[n:, :n], 1)
+        K[k] = Kk
+        Acl = ABk[:, :n] - ABk[:, n:] @ Kk
+        IK[n:] = -Kk
+        Pk = Acl.T @ Pn @ Acl + IK.T @ W[k] @ IK
+        P[k] = 0.5 * (Pk + Pk.T)
     if not (np.isfinite(P[0]).all() and np.isfinite(K[0]).all()):
         raise np.linalg.LinAlgError("non-finite values in the Riccati recursion")
     return K, P
@@ -308,7 +346,7 @@ def dlqr(A, B, Q, R, S=None):
     return K, P
 
 
-def tv_dlqr(A, B, Q, R, P_N, S=None):
+def tv_dlqr(A, B, Q, R, P_N, S=None, stabilized=False):
     """Finite-horizon time-varying discrete LQR (backward Riccati recursion).
 
     ``Γ_k = R_k + B_kᵀP_{k+1}B_k``, ``K_k = Γ_k⁻¹(B_kᵀP_{k+1}A_k + S_kᵀ)``,
@@ -325,6 +363,12 @@ def tv_dlqr(A, B, Q, R, P_N, S=None):
         Terminal weight.
     S : ndarray, shape (N, nx, nu) or (nx, nu), optional
         Cross weight.
+    stabilized : bool, optional
+        Form ``P_k`` in Joseph form, ``(A_k - B_kK_k)ᵀP_{k+1}(A_k - B_kK_k) +
+        [I; -K_k]ᵀ[[Q_k, S_k], [S_kᵀ, R_k]][I; -K_k]``, a sum of congruences that
+        stays positive semidefinite with weights of very different sizes (such as a
+        barrier's near its bound), where the default difference form can lose
+        definiteness to rounding; slower (docs/riccati.md).
 
     Returns
     -------
@@ -343,7 +387,7 @@ def tv_dlqr(A, B, Q, R, P_N, S=None):
     if P_N.shape != (nx, nx):
         raise ValueError(f"P_N must have shape {(nx, nx)}, got {P_N.shape}")
     ws, _ = _build_blocks(A, B, Q, R, S)
-    return _riccati_sweep(ws.AB, ws.ABt, ws.W, P_N, nu)
+    return _riccati_sweep(ws.AB, ws.ABt, ws.W, P_N, nu, stabilized)
 
 
 @dataclass(eq=False)
@@ -433,7 +477,7 @@ class LQSolution:
         return float(J) + self.linear_cost(dX, dU)
 
 
-def solve_lq(A, B, Q, R, a, b, P_N, r_N, S=None):
+def solve_lq(A, B, Q, R, a, b, P_N, r_N, S=None, stabilized=False):
     """Solve the discrete affine LQ problem with ``δx_0 = 0``.
 
     Minimizes ``J`` (module docstring) over ``δx, δu`` subject to
@@ -462,6 +506,12 @@ def solve_lq(A, B, Q, R, a, b, P_N, r_N, S=None):
         Linear terminal cost.
     S : ndarray, shape (N, nx, nu) or (nx, nu), optional
         Cross weight.
+    stabilized : bool, optional
+        Form ``P_k`` in Joseph form, ``(A_k - B_kK_k)ᵀP_{k+1}(A_k - B_kK_k) +
+        [I; -K_k]ᵀ[[Q_k, S_k], [S_kᵀ, R_k]][I; -K_k]``, a sum of congruences that
+        stays positive semidefinite with weights of very different sizes (such as a
+        barrier's near its bound), where the default difference form can lose
+        definiteness to rounding; slower (docs/riccati.md).
 
     Returns
     -------
@@ -488,7 +538,7 @@ def solve_lq(A, B, Q, R, a, b, P_N, r_N, S=None):
     Pt_end[:nx, :nx] = P_N
     Pt_end[:nx, nx] = r_N
     Pt_end[nx, :nx] = r_N
-    Kt, Pt = _riccati_sweep(ws.AB, ws.ABt, ws.W, Pt_end, nu)
+    Kt, Pt = _riccati_sweep(ws.AB, ws.ABt, ws.W, Pt_end, nu, stabilized)
 
     # forward pass on the augmented closed loop  x_{k+1} = (A - B K̃) [x_k; 1]
     Acl = ws.Acl

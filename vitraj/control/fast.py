@@ -51,7 +51,7 @@ def _p(a):
     return None if a is None else a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
 
 
-def riccati(A, B, Q, R, P_N, S=None, a=None, b=None, r_N=None, curvature=None, theta=1.0):
+def riccati(A, B, Q, R, P_N, S=None, a=None, b=None, r_N=None, curvature=None, theta=1.0, stabilized=False):
     """Time-varying Riccati recursion; with ``a, b, r_N`` also the affine LQ solution.
 
     Parameters
@@ -65,6 +65,10 @@ def riccati(A, B, Q, R, P_N, S=None, a=None, b=None, r_N=None, curvature=None, t
         are formed inside the recursion, never as arrays.
     theta : float
         Their factor.
+    stabilized : bool
+        Solve in Joseph form (:func:`~vitraj.control.discrete.solve_lq`, in numpy):
+        for models positive semidefinite by construction whose fast recursion lost
+        definiteness to rounding.
 
     Returns a dict with ``K`` (N, nu, nx), ``P`` (N+1, nx, nx) and, when affine,
     ``C`` (N, nu), ``r`` (N+1, nx), ``dX`` (N+1, nx), ``dU`` (N, nu). Raises
@@ -74,7 +78,7 @@ def riccati(A, B, Q, R, P_N, S=None, a=None, b=None, r_N=None, curvature=None, t
     A = np.asarray(A, float)
     N, nx, nu = A.shape[0], A.shape[1], np.shape(B)[2]
     affine = a is not None
-    lib = _library()
+    lib = None if stabilized else _library()
     if lib is None:
         if curvature is not None:
             QX, SX, RX = curvature
@@ -83,9 +87,9 @@ def riccati(A, B, Q, R, P_N, S=None, a=None, b=None, r_N=None, curvature=None, t
             if SX is not None:
                 S = theta * np.asarray(SX, float) + (0.0 if S is None else np.asarray(S, float))
         if affine:
-            sol = solve_lq(A, B, Q, R, a, b, P_N, r_N, S=S)
+            sol = solve_lq(A, B, Q, R, a, b, P_N, r_N, S=S, stabilized=stabilized)
             return {"K": sol.K, "P": sol.P, "C": sol.C, "r": sol.r, "dX": sol.dX, "dU": sol.dU}
-        K, P = tv_dlqr(A, B, Q, R, P_N, S=S)
+        K, P = tv_dlqr(A, B, Q, R, P_N, S=S, stabilized=stabilized)
         return {"K": K, "P": P}
     Qa = np.asarray(Q, float)
     Qa = Qa[:N] if Qa.ndim == 3 and Qa.shape[0] == N + 1 else Qa

@@ -205,13 +205,28 @@ class DiscreteProblem:
             return (dX, dU), dgz
         else:
             raise ValueError(f"unknown descent method {method!r}")
-        sol = riccati(A, B, Q, R, P, S=S, a=a, b=b, r_N=rN)
+        sol = self._riccati_psd(A, B, Q, R, P, S=S, a=a, b=b, r_N=rN)
         self._model = (A, B, Q, S, R, P, None, 1.0, False)
         dX, dU = sol["dX"], sol["dU"]
         if method == "quasi-newton":
             dX, dU = self._interior(eta, lin, (dX, dU), None, 1.0)
         dgz = _pairing((a, b, rN), (dX, dU))
         return (dX, dU), dgz
+
+    def _riccati_psd(self, *args, curvature=None, **kwargs):
+        """:func:`~vitraj.control.fast.riccati` for a model; one positive semidefinite
+        by construction (no ``curvature``: the cost's Hessians and the barrier's
+        regularized blocks) that the fast recursion reports indefinite has lost its
+        definiteness to rounding (barrier weights near a bound reach 1e15 against
+        tracking weights of order 1) and is solved again in Joseph form (recorded)."""
+        try:
+            return riccati(*args, curvature=curvature, **kwargs)
+        except NotPositiveDefiniteError:
+            if curvature is not None:
+                raise
+            sol = riccati(*args, stabilized=True, **kwargs)
+            self.notes.append("Riccati in Joseph form (rounding)")
+            return sol
 
     def tracking_model(self, eta, curvature=None, theta=1.0):
         """The quadratic model of the tracking cost on the tangent space at ``eta``,
@@ -327,8 +342,8 @@ class DiscreteProblem:
             d, y, phi, hv, moved = trial, y_trial, phi_trial, hv_trial, True
             ga, gb, bQ, bS, bR, *g_bar = bar.linearized_terms(eta, lin, y, d, gradient=True)
             try:
-                sol = riccati(lin.A, lin.B, Q + bQ, R + bR, P, S=bS if S is None else S + bS, a=a_t + ga, b=b_t + gb,
-                              r_N=rN, curvature=curvature, theta=theta)
+                sol = self._riccati_psd(lin.A, lin.B, Q + bQ, R + bR, P, S=bS if S is None else S + bS, a=a_t + ga,
+                                        b=b_t + gb, r_N=rN, curvature=curvature, theta=theta)
             except NotPositiveDefiniteError:
                 break
             full = (sol["dX"], sol["dU"])
@@ -362,7 +377,8 @@ class DiscreteProblem:
             return None
         self._correction_defect = worst
         try:
-            sol = riccati(A, B, Q, R, P, S=S, a=a, b=b, r_N=np.zeros(A.shape[1]), curvature=curvature, theta=theta)
+            sol = self._riccati_psd(A, B, Q, R, P, S=S, a=a, b=b, r_N=np.zeros(A.shape[1]), curvature=curvature,
+                                    theta=theta)
         except NotPositiveDefiniteError:
             return None
         if xi is None:
