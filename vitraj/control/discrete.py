@@ -507,11 +507,7 @@ def solve_lq(A, B, Q, R, a, b, P_N, r_N, S=None, stabilized=False):
     S : ndarray, shape (N, nx, nu) or (nx, nu), optional
         Cross weight.
     stabilized : bool, optional
-        Form ``P_k`` in Joseph form, ``(A_k - B_kK_k)ᵀP_{k+1}(A_k - B_kK_k) +
-        [I; -K_k]ᵀ[[Q_k, S_k], [S_kᵀ, R_k]][I; -K_k]``, a sum of congruences that
-        stays positive semidefinite with weights of very different sizes (such as a
-        barrier's near its bound), where the default difference form can lose
-        definiteness to rounding; slower (docs/riccati.md).
+        ``P_k`` in Joseph form, as :func:`tv_dlqr`.
 
     Returns
     -------
