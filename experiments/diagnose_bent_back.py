@@ -25,9 +25,10 @@ links 0.25 + 0.2577 m, string origin at ``(string_x, 2)``):
 * *min scaled*: the smallest scaled constraint value ``c / s`` of the barrier
   (docs/constraints.md); its collapse over the last iterations is the barrier's jam.
 
-Cases: ``auto start`` is the benchmark's (the pipeline's ``initial="auto"``: the pose
-nearest the desired first pose that the string holds, here with the string origin
-2.37 m *behind* the shoulder); ``held rest start`` starts from the bundled wave's rest
+Cases: ``auto start`` is the benchmark's (the pipeline's ``initial="auto"``; since the
+held-start choice of docs/constraints.md §4 the held pose of the desired pose at 1.5 s,
+origin 2.63 m ahead; before it the pose nearest the desired first pose that the string
+holds, origin 2.37 m *behind* the shoulder); ``held rest start`` starts from the bundled wave's rest
 pose (shoulder 0.1, elbow 0.6 rad, origin 0.955 m ahead, held at rest); ``+ reach >= m``
 adds the constraint ``reach slack(U_k) >= m`` (experimental, this model only).
 """

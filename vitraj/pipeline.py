@@ -16,9 +16,11 @@ import numpy as np
 
 from .dynamics.discrete import DiscreteSystem
 from .dynamics.strings import string_rows, string_tensions, world_points
-from .dynamics.vi import MidpointVI, SingularPoseError, project_configuration, singular_constraints
+from .dynamics.vi import (ConvergenceError, MidpointVI, SingularPoseError, project_configuration,
+                          singular_constraints)
 from .model.elements import DistanceConstraint
-from .optimize.constraints import DEFAULT_MIN_TENSION, TensionLimit, configuration_limits, stand_limits
+from .optimize.constraints import (DEFAULT_MIN_TENSION, TensionLimit, configuration_limits, reach_limits,
+                                   stand_limits)
 from .optimize.cost import TrackingCost, kinematic_acceleration_weights
 from .optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
 
@@ -255,6 +257,10 @@ _PER_STEP = {"momentum_weight": "dynamic_rate", "kinematic_velocity_weight": "ki
              "input_weight": "input", "kinematic_acceleration_weight": "kinematic_acceleration"}
 
 
+#: desired poses tried as held starts by :func:`tracking_problem` (``initial="auto"``)
+HELD_CANDIDATES = 9
+
+
 def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=None, q0=None, initial="auto",
                      **per_step):
     """Discrete system, tracking cost and initial trajectory for a desired trajectory.
@@ -284,7 +290,11 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
     less (its initial trajectory violates the floor), from the nearest pose the strings
     hold at rest, each pulling at least twice the floor
     (:func:`vitraj.dynamics.holding.hold_pose`, relative weights ``desired.weights``);
-    ``initial="desired"`` keeps the desired first pose.
+    ``initial="desired"`` keeps the desired first pose. The held pose is that of the
+    desired pose at one of ``HELD_CANDIDATES`` evenly spaced steps (the first
+    included), the one whose initial trajectory (held at rest) has the lowest tracking
+    cost: a pose no string holds has several held neighbours, in different basins of
+    the optimization (docs/constraints.md §4, "Held starts").
 
     ``per_step``: the keyword weights of before (``momentum_weight``,
     ``kinematic_velocity_weight``, ``input_weight``, ``kinematic_acceleration_weight``,
@@ -318,17 +328,33 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
         if any(t[1:].min() < min_tension for t in T.values() if len(t) > 1):
             from .dynamics.holding import hold_pose
 
-            held = hold_pose(model, qd[0], weights=desired.weights, margin=2 * min_tension)
-            if held.held:
-                eta0 = initial_trajectory(system, consistent_pose(model, held.q), len(qd) - 1)
+            best = None
+            for k in np.unique(np.linspace(0, len(qd) - 1, HELD_CANDIDATES).round().astype(int)):
+                held = hold_pose(model, qd[k], weights=desired.weights, margin=2 * min_tension)
+                if not held.held:
+                    continue
+                try:
+                    eta = initial_trajectory(system, consistent_pose(model, held.q), len(qd) - 1)
+                except ConvergenceError:
+                    continue
+                g = cost.value(eta.X, eta.U)
+                if best is None or g < best[0]:
+                    best = (g, eta)
+            if best is not None:
+                eta0 = best[1]
     return system, cost, eta0, weights.resolved(model, desired)
 
 
-def tracking_constraints(system, stand=None, min_tension=DEFAULT_MIN_TENSION, joint_limits=True) -> list:
+def tracking_constraints(system, stand=None, min_tension=DEFAULT_MIN_TENSION, joint_limits=True,
+                         reach=False) -> list:
     """The constraints of a marionette run (:mod:`vitraj.optimize.constraints`): every
     string's tension at least ``min_tension`` [N] (None: strings may push), the string
     inputs within ``stand``'s axis limits (a :class:`vitraj.playback.stand.Stand`, or
-    None), and the model's joint limits (``joint_limits``)."""
+    None), and the model's joint limits (``joint_limits``); with any of these and
+    ``reach``, every string input within its hook's reach
+    (:func:`~vitraj.optimize.constraints.reach_limits`, which changes no feasible set:
+    outside it the VI step has no solution; off by default: measured to cost the hard
+    waves iterations without making ``bent_back`` converge, docs/constraints.md §4)."""
     out = []
     if min_tension is not None and any(c.length_config for c, _ in string_rows(system.model).values()):
         out.append(TensionLimit(system, min_tension))
@@ -336,7 +362,10 @@ def tracking_constraints(system, stand=None, min_tension=DEFAULT_MIN_TENSION, jo
         out.append(stand_limits(system, stand))
     if joint_limits:
         out.append(configuration_limits(system))
-    return [c for c in out if c is not None]
+    out = [c for c in out if c is not None]
+    if out and reach:  # the strings' reach: the boundary of the projection's domain (docs/constraints.md eq. 1.3)
+        out += [c for c in [reach_limits(system)] if c is not None]
+    return out
 
 
 def tracking_optimizer(system, cost, constraints=()):

@@ -18,6 +18,11 @@ contracted with a weight ``w_ki`` per row. They are
   side), e.g. the stand's axes (:func:`stand_limits`: position ``rho_k``, velocity
   ``(rho_k - q_k^K)/dt`` and acceleration ``(rho_k - q_k^K - dt v_k)/dt^2`` of each
   axis, the finite differences the playback preflight checks);
+* :class:`ReachLimit` — every string input within reach: ``d_k - R <= L_{k+1} <= d_k + R``
+  with ``d_k`` the distance of the string's origin (placed by ``rho_k``) from the fixed
+  anchor of its hook's chain and ``R`` the chain's reach (docs/constraints.md §1,
+  eq. 1.3); outside it the VI step has no solution, and on its boundary the string is
+  singular (the chain straight along the string);
 * :class:`ConfigurationLimits` — ``lower <= q_{k+1}[j] <= upper`` on dynamic
   configurations (joint limits declared in a model file), on the output of the step
   (so ``q_1 .. q_N`` are all constrained; ``q_0`` is given); its curvature is that of
@@ -35,8 +40,8 @@ import numpy as np
 
 from ..dynamics.strings import string_rows
 
-__all__ = ["DEFAULT_MIN_TENSION", "TensionLimit", "LinearLimits", "ConfigurationLimits", "stand_limits",
-           "configuration_limits"]
+__all__ = ["DEFAULT_MIN_TENSION", "TensionLimit", "LinearLimits", "ReachLimit", "ConfigurationLimits",
+           "stand_limits", "configuration_limits", "chain_reach", "reach_limits"]
 
 #: default floor on every string's tension [N]: strings only pull
 DEFAULT_MIN_TENSION = 0.1
@@ -215,6 +220,174 @@ class LinearLimits:
 
     def curvature(self, eta, lin, W) -> dict:
         return {}
+
+
+def chain_reach(model, point):
+    """The fixed anchor of the chain that carries ``point`` and the chain's reach.
+
+    Walking from ``point``'s frame toward the world, the chain ends at the first frame
+    that no dynamic configuration moves; its origin is the *anchor* ``A``. Below it,
+    rotations (driven or constant) leave distances unchanged and each constant
+    translation adds its length, so ``|p - A| <= R`` with ``R`` the sum of the
+    constant translations' lengths and ``|point.xyz|`` (the triangle inequality; exact
+    when the chain can straighten, as a planar chain of revolute joints can;
+    docs/constraints.md eq. 1.3).
+
+    Parameters
+    ----------
+    model : Model
+    point : Point
+
+    Returns
+    -------
+    (A, R) : (ndarray (3,), float), or None
+        None when a dynamic configuration drives a translation on the chain (no bound
+        without joint limits), when a configuration moves the anchor, or when no dynamic
+        configuration moves ``point``.
+    """
+    dynamic = {model.config_names[i] for i in model.dynamic_indices}
+    R = float(np.linalg.norm(point.xyz))
+    name, moved = point.frame, False
+    while name != "world":
+        f = model.frame(name)
+        if not any(model.configs[j].name in dynamic for j in model.path(name)):
+            break                                  # nothing dynamic above: the anchor
+        if f.config is not None and f.config in dynamic:
+            if f.is_translation:
+                return None
+            moved = True
+        elif f.kind == "const":
+            R += float(np.linalg.norm(f.xyz))
+        elif f.is_translation:
+            R += abs(float(f.value))
+        name = f.parent
+    if not moved or (name != "world" and model.path(name)):
+        return None
+    from ..dynamics.strings import world_points
+    from ..model.elements import Point
+
+    A = world_points(model, np.zeros(model.nq), [Point(name)])[0] if name != "world" else np.zeros(3)
+    return A, R
+
+
+class ReachLimit:
+    """Every string input within reach (module docstring; docs/constraints.md eq. 1.3).
+
+    For a string whose hook is carried by a chain with anchor ``A`` and reach ``R``
+    (:func:`chain_reach`) and whose origin moves by translations of its kinematic
+    configurations, ``o(rho) = b0 + B rho_o``: the rows
+
+        ``d_k + R - L_{k+1} >= 0``  and  ``L_{k+1} - d_k + R >= 0``,   ``d_k = |o(rho_k) - A|``,
+
+    on every step (``rho_k = q^K_{k+1}``, the step's string input; ``L_{k+1}`` its
+    length entry). No configuration satisfies the string's constraint outside them (the
+    VI step has no solution), and on the first one's boundary the chain lies straight
+    along the string, where the step is singular, so the rows only make the barrier see
+    a boundary the projection has anyway. Each row's value is a function of ``U_k``
+    alone: first derivatives ``dd/drho_o = n^T B`` with ``n = (o - A) / d``, second
+    ``B^T (I - n n^T) B / d``.
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+    strings : sequence of StringGeometry
+        (:func:`vitraj.dynamics.holding.string_geometry`) with their anchors and
+        reaches, as built by :func:`reach_limits`.
+    anchors : (n, 3), reaches : (n,)
+    origins : list of (b0 (3,), B (3, n_o), columns of U)
+    scale : (n,)
+        ``s`` [m] of each string's rows.
+    """
+
+    kind = "reach"
+
+    def __init__(self, system, strings, anchors, reaches, origins, scale):
+        self.system = system
+        nu, K = system.nu, list(system.K)
+        self.strings = tuple(strings)
+        self.anchor = np.asarray(anchors, float).reshape(-1, 3)
+        self.reach = np.asarray(reaches, float)
+        self.origins = list(origins)
+        self.length_u = np.array([nu + K.index(s.length) for s in strings], dtype=int)
+        names, sc = [], []
+        for s, r, si in zip(strings, self.reach, np.broadcast_to(scale, (len(strings),))):
+            names += [f"{s.name} length <= reach", f"{s.name} length >= inner reach"]
+            sc += [si, si]
+        self.names = tuple(names)
+        self.scale = np.array(sc, dtype=float)
+        self.bound = np.zeros(len(names))
+
+    @property
+    def m(self) -> int:
+        return len(self.names)
+
+    def mask(self, N) -> np.ndarray:
+        return np.ones((N, self.m), dtype=bool)
+
+    def _distance(self, U):
+        """Per string: ``d`` (N,), the unit vector ``n`` (N, 3) and ``B``, columns."""
+        out = []
+        for (b0, B, cols), A in zip(self.origins, self.anchor):
+            r = b0 + U[:, cols] @ B.T - A
+            d = np.linalg.norm(r, axis=1)
+            out.append((d, r / d[:, None], B, cols))
+        return out
+
+    def values(self, eta) -> np.ndarray:
+        U = eta.U
+        c = np.empty((len(U), self.m))
+        for i, (d, _, _, _) in enumerate(self._distance(U)):
+            L = U[:, self.length_u[i]]
+            c[:, 2 * i] = d + self.reach[i] - L
+            c[:, 2 * i + 1] = L - d + self.reach[i]
+        return c
+
+    def jacobians(self, eta, lin):
+        U = eta.U
+        N = len(U)
+        cX = np.zeros((N, self.m, eta.X.shape[1]))
+        cU = np.zeros((N, self.m, U.shape[1]))
+        for i, (d, n, B, cols) in enumerate(self._distance(U)):
+            g = n @ B                                          # (N, n_o)
+            cU[:, 2 * i, cols] = g
+            cU[:, 2 * i + 1, cols] = -g
+            cU[:, 2 * i, self.length_u[i]] = -1.0
+            cU[:, 2 * i + 1, self.length_u[i]] = 1.0
+        return cX, cU
+
+    def curvature(self, eta, lin, W) -> dict:
+        U = eta.U
+        H = np.zeros((len(U), U.shape[1], U.shape[1]))
+        for i, (d, n, B, cols) in enumerate(self._distance(U)):
+            P = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
+            Hd = np.einsum("ai,kab,bj->kij", B, P, B) / d[:, None, None]
+            w = W[:, 2 * i] - W[:, 2 * i + 1]
+            H[:, cols[:, None], cols[None, :]] += w[:, None, None] * Hd
+        return {"HUU": H}
+
+
+def reach_limits(system, scale_fraction=0.2) -> ReachLimit | None:
+    """:class:`ReachLimit` for every string of ``system``'s model whose hook's chain has
+    a reach (:func:`chain_reach`) and whose origin moves by translations; the rows'
+    scale is ``scale_fraction`` times the reach. None when no string qualifies."""
+    from ..dynamics.holding import _affine_origin, string_geometry
+
+    model = system.model
+    K = list(system.K)
+    q = np.zeros(model.nq)
+    found = []
+    for s in string_geometry(model):
+        ar = chain_reach(model, s.hook)
+        affine = _affine_origin(model, s, q)
+        if ar is None or affine is None:
+            continue
+        b0, B = affine
+        cols = np.array([system.nu + K.index(j) for j in s.origin_configs], dtype=int)
+        found.append((s, ar[0], ar[1], (b0, B, cols)))
+    if not found:
+        return None
+    s, A, R, o = zip(*found)
+    return ReachLimit(system, s, A, R, o, scale_fraction * np.array(R))
 
 
 class ConfigurationLimits:

@@ -1,0 +1,147 @@
+"""The strings' reach rows (vitraj.optimize.constraints.ReachLimit, docs/constraints.md
+eq. 1.3) against closed-form geometry of the marionette arm and finite differences; and
+the held start chosen among several desired poses (vitraj.pipeline.tracking_problem)."""
+
+import numpy as np
+import pytest
+
+from vitraj.animation import load_mapping, read_animation
+from vitraj.animation.mapping import desired_trajectory
+from vitraj.dynamics.discrete import DiscreteSystem, DiscreteTrajectory
+from vitraj.dynamics.holding import hold_pose, string_geometry
+from vitraj.dynamics.strings import string_tensions, world_points
+from vitraj.dynamics.vi import MidpointVI
+from vitraj.model.files import load_model, models_dir
+from vitraj.optimize.constraints import chain_reach, reach_limits
+from vitraj import pipeline
+
+ROOT = models_dir().parent
+UPPER, FORE, BAR = 0.25, 0.2577, 2.0   # m: models/marionette_arm.toml's links and bar height
+
+
+@pytest.fixture(scope="module")
+def arm():
+    model = load_model(models_dir() / "marionette_arm.toml")
+    return model, DiscreteSystem(MidpointVI(model, 0.01))
+
+
+def _eta(sysd, U):
+    N = len(U)
+    return DiscreteTrajectory(np.zeros((N + 1, sysd.nx)), U, np.zeros((N, sysd.nc)))
+
+
+def test_chain_reach_of_the_arm_is_its_links(arm):
+    model, _ = arm
+    (s,) = string_geometry(model)
+    A, R = chain_reach(model, s.hook)
+    np.testing.assert_allclose(A, 0.0, atol=1e-15)          # the shoulder, at the world origin
+    assert R == pytest.approx(UPPER + FORE, abs=1e-12)
+
+
+def test_reach_rows_are_the_extreme_distances(arm):
+    """c_hi = d + R - L and c_lo = L - d + R with d = |origin - shoulder| (closed form), and
+    d +- R are the largest / smallest hand-origin distances over every arm pose (a grid)."""
+    model, sysd = arm
+    con = reach_limits(sysd)
+    x = np.array([-1.5, 0.0, 0.4, 2.3])
+    L = np.array([2.2, 2.4, 2.6, 3.0])
+    U = np.column_stack([x, L])
+    c = con.values(_eta(sysd, U))
+    d = np.hypot(x, BAR)
+    np.testing.assert_allclose(c[:, 0], d + UPPER + FORE - L, atol=1e-12)
+    np.testing.assert_allclose(c[:, 1], L - d + UPPER + FORE, atol=1e-12)
+    a, b = np.meshgrid(np.linspace(-np.pi, np.pi, 181), np.linspace(-np.pi, np.pi, 181))
+    for xi in x:
+        q = np.column_stack([a.ravel(), b.ravel(), np.full(a.size, xi), np.full(a.size, 2.5)])
+        hand, origin = np.moveaxis(world_points(model, q, [model.constraints[0].a, model.constraints[0].b]), 1, 0)
+        dist = np.linalg.norm(hand - origin, axis=1)
+        ref = con.values(_eta(sysd, np.array([[xi, 0.0]])))[0]
+        assert dist.max() == pytest.approx(ref[0], abs=2e-4)       # d + R - 0
+        assert dist.min() == pytest.approx(-ref[1], abs=2e-4)      # -(0 - d + R)
+
+
+def test_reach_jacobians_and_curvature_match_finite_differences(arm):
+    _, sysd = arm
+    con = reach_limits(sysd)
+    rng = np.random.default_rng(3)
+    U = np.column_stack([rng.uniform(-2, 2, 5), rng.uniform(2.0, 3.0, 5)])
+    eta = _eta(sysd, U)
+    cX, cU = con.jacobians(eta, None)
+    assert not cX.any()
+    W = rng.normal(size=(len(U), con.m))
+    H = con.curvature(eta, None, W)["HUU"]
+    h = 1e-6
+    for i in range(sysd.nU):
+        e = np.zeros(sysd.nU)
+        e[i] = h
+        fd = (con.values(_eta(sysd, U + e)) - con.values(_eta(sysd, U - e))) / (2 * h)
+        np.testing.assert_allclose(cU[:, :, i], fd, atol=1e-8)
+        gp = np.einsum("km,kmj->kj", W, con.jacobians(_eta(sysd, U + e), None)[1])
+        gm = np.einsum("km,kmj->kj", W, con.jacobians(_eta(sysd, U - e), None)[1])
+        np.testing.assert_allclose(H[:, i, :], (gp - gm) / (2 * h), atol=1e-7)
+
+
+SLIDER = """
+[model]
+name = "slider"
+gravity = [0.0, -9.8, 0.0]
+[[frame]]
+name = "cart"
+parent = "world"
+type = "tx"
+config = "x"
+[[frame]]
+name = "hook"
+parent = "cart"
+type = "ty"
+value = -0.5
+[[frame]]
+name = "origin"
+parent = "world"
+type = "tx"
+config = "string_x"
+kinematic = true
+[[frame]]
+name = "len"
+parent = "world"
+type = "tz"
+config = "string_length"
+kinematic = true
+[[body]]
+name = "cart"
+frame = "hook"
+mass = 1.0
+[[constraint]]
+name = "string"
+type = "distance"
+a = "hook"
+b = "origin"
+length_config = "string_length"
+"""
+
+
+def test_no_reach_for_a_chain_with_a_dynamic_translation(tmp_path):
+    """A hook moved by a dynamic translation has no reach bound: no rows."""
+    path = tmp_path / "slider.toml"
+    path.write_text(SLIDER)
+    model = load_model(path)
+    (s,) = string_geometry(model)
+    assert chain_reach(model, s.hook) is None
+    assert reach_limits(DiscreteSystem(MidpointVI(model, 0.01))) is None
+
+
+def test_held_start_is_the_cheapest_candidate():
+    """bent_back's first pose is not held; the start is the held pose (tensions >= twice
+    the floor, at rest) among the candidates whose initial trajectory tracks best, here
+    cheaper than holding the first pose itself (docs/constraints.md §4)."""
+    model = load_model(models_dir() / "marionette_arm.toml")
+    desired = desired_trajectory(read_animation(ROOT / "experiments" / "waves" / "bent_back.anim.toml"),
+                                 load_mapping(models_dir() / "waving_arm.map.toml"), model, 0.01)
+    system, cost, eta0, _ = pipeline.tracking_problem(model, desired, 0.01, min_tension=0.1)
+    first = hold_pose(model, desired.q[0], weights=desired.weights, margin=0.2)
+    _, _, eta_first, _ = pipeline.tracking_problem(model, desired, 0.01, min_tension=0.1, q0=first.q)
+    g0, g_first = cost.value(eta0.X, eta0.U), cost.value(eta_first.X, eta_first.U)
+    assert g0 < 0.6 * g_first
+    T = string_tensions(model, eta0.X[:, :model.nq], eta0.lam, 0.01)["string"][1:]
+    assert T.min() >= 0.2 - 1e-6
+    np.testing.assert_allclose(eta0.X[:, :2], np.broadcast_to(eta0.X[0, :2], (len(eta0.X), 2)), atol=1e-6)   # held at rest
