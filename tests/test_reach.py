@@ -5,6 +5,7 @@ the held start chosen among several desired poses (vitraj.pipeline.tracking_prob
 import numpy as np
 import pytest
 
+from vitraj import pipeline
 from vitraj.animation import load_mapping, read_animation
 from vitraj.animation.mapping import desired_trajectory
 from vitraj.dynamics.discrete import DiscreteSystem, DiscreteTrajectory
@@ -13,7 +14,6 @@ from vitraj.dynamics.strings import string_tensions, world_points
 from vitraj.dynamics.vi import MidpointVI
 from vitraj.model.files import load_model, models_dir
 from vitraj.optimize.constraints import chain_reach, reach_limits
-from vitraj import pipeline
 
 ROOT = models_dir().parent
 UPPER, FORE, BAR = 0.25, 0.2577, 2.0   # m: models/marionette_arm.toml's links and bar height
@@ -145,3 +145,25 @@ def test_held_start_is_the_cheapest_candidate():
     T = string_tensions(model, eta0.X[:, :model.nq], eta0.lam, 0.01)["string"][1:]
     assert T.min() >= 0.2 - 1e-6
     np.testing.assert_allclose(eta0.X[:, :2], np.broadcast_to(eta0.X[0, :2], (len(eta0.X), 2)), atol=1e-6)   # held at rest
+
+
+def test_held_start_within_the_stand_comes_first():
+    """With the bundled stand, the cheapest held start of bent_back (origin 2.6 m in
+    front of the shoulder) is outside the carriage's travel and could never become
+    feasible (the initial state is fixed); the start chosen is within every stand row
+    and still held, at a higher initial cost."""
+    from vitraj.optimize.barrier import Barrier
+    from vitraj.optimize.constraints import stand_limits
+    from vitraj.playback.stand import load_stand
+
+    model = load_model(models_dir() / "marionette_arm.toml")
+    stand = load_stand(models_dir() / "stand_marionette_arm.toml")
+    desired = desired_trajectory(read_animation(ROOT / "experiments" / "waves" / "bent_back.anim.toml"),
+                                 load_mapping(models_dir() / "waving_arm.map.toml"), model, 0.01)
+    system, cost, free, _ = pipeline.tracking_problem(model, desired, 0.01, min_tension=0.1)
+    _, _, held, _ = pipeline.tracking_problem(model, desired, 0.01, min_tension=0.1, stand=stand)
+    rows = Barrier([stand_limits(system, stand)], 0.01)
+    assert rows.min_scaled(free) < 0 < rows.min_scaled(held)
+    assert cost.value(held.X, held.U) > cost.value(free.X, free.U)
+    T = string_tensions(model, held.X[:, :model.nq], held.lam, 0.01)["string"][1:]
+    assert T.min() >= 0.2 - 1e-6

@@ -16,11 +16,9 @@ import numpy as np
 
 from .dynamics.discrete import DiscreteSystem
 from .dynamics.strings import string_rows, string_tensions, world_points
-from .dynamics.vi import (ConvergenceError, MidpointVI, SingularPoseError, project_configuration,
-                          singular_constraints)
+from .dynamics.vi import ConvergenceError, MidpointVI, SingularPoseError, project_configuration, singular_constraints
 from .model.elements import DistanceConstraint
-from .optimize.constraints import (DEFAULT_MIN_TENSION, TensionLimit, configuration_limits, reach_limits,
-                                   stand_limits)
+from .optimize.constraints import DEFAULT_MIN_TENSION, TensionLimit, configuration_limits, reach_limits, stand_limits
 from .optimize.cost import TrackingCost, kinematic_acceleration_weights
 from .optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
 
@@ -262,7 +260,7 @@ HELD_CANDIDATES = 9
 
 
 def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=None, q0=None, initial="auto",
-                     **per_step):
+                     stand=None, **per_step):
     """Discrete system, tracking cost and initial trajectory for a desired trajectory.
 
     The cost (:mod:`vitraj.optimize.cost`, ½ convention) is the quadrature
@@ -294,7 +292,10 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
     desired pose at one of ``HELD_CANDIDATES`` evenly spaced steps (the first
     included), the one whose initial trajectory (held at rest) has the lowest tracking
     cost: a pose no string holds has several held neighbours, in different basins of
-    the optimization (docs/constraints.md §4, "Held starts").
+    the optimization (docs/constraints.md §4, "Held starts"); among them, those within
+    ``stand``'s limits (a :class:`vitraj.playback.stand.Stand`, or None) and the
+    model's joint limits come first (the initial state is fixed: a start outside them
+    cannot become feasible).
 
     ``per_step``: the keyword weights of before (``momentum_weight``,
     ``kinematic_velocity_weight``, ``input_weight``, ``kinematic_acceleration_weight``,
@@ -327,7 +328,10 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
         T = string_tensions(model, eta0.X[:, :system.nq], eta0.lam, dt)
         if any(t[1:].min() < min_tension for t in T.values() if len(t) > 1):
             from .dynamics.holding import hold_pose
+            from .optimize.barrier import Barrier
 
+            limits = tracking_constraints(system, stand, None, True)
+            within = (lambda eta: Barrier(limits, dt).min_scaled(eta) > 0) if limits else (lambda eta: True)
             best = None
             for k in np.unique(np.linspace(0, len(qd) - 1, HELD_CANDIDATES).round().astype(int)):
                 held = hold_pose(model, qd[k], weights=desired.weights, margin=2 * min_tension)
@@ -337,9 +341,9 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
                     eta = initial_trajectory(system, consistent_pose(model, held.q), len(qd) - 1)
                 except ConvergenceError:
                     continue
-                g = cost.value(eta.X, eta.U)
-                if best is None or g < best[0]:
-                    best = (g, eta)
+                key = (not within(eta), cost.value(eta.X, eta.U))
+                if best is None or key < best[0]:
+                    best = (key, eta)
             if best is not None:
                 eta0 = best[1]
     return system, cost, eta0, weights.resolved(model, desired)
@@ -389,7 +393,7 @@ def run_tracking(model, desired, dt, schedule=None, max_iter=100, observers=(), 
     identity metric makes tiny steps against a barrier). ``options`` go to
     :meth:`DiscreteProblem.solve` (e.g. the barrier's ``epsilon``). Returns TrackingRun."""
     system, cost, eta0, resolved = tracking_problem(model, desired, dt, weights, tol=tol, min_tension=min_tension,
-                                                    q0=q0, initial=initial)
+                                                    q0=q0, initial=initial, stand=stand)
     constraints = tracking_constraints(system, stand, min_tension, joint_limits)
     problem = tracking_optimizer(system, cost, constraints)
     if schedule is None:

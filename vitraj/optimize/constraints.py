@@ -310,7 +310,7 @@ class ReachLimit:
         self.origins = list(origins)
         self.length_u = np.array([nu + K.index(s.length) for s in strings], dtype=int)
         names, sc = [], []
-        for s, r, si in zip(strings, self.reach, np.broadcast_to(scale, (len(strings),))):
+        for s, _r, si in zip(strings, self.reach, np.broadcast_to(scale, (len(strings),))):
             names += [f"{s.name} length <= reach", f"{s.name} length >= inner reach"]
             sc += [si, si]
         self.names = tuple(names)
@@ -347,7 +347,7 @@ class ReachLimit:
         N = len(U)
         cX = np.zeros((N, self.m, eta.X.shape[1]))
         cU = np.zeros((N, self.m, U.shape[1]))
-        for i, (d, n, B, cols) in enumerate(self._distance(U)):
+        for i, (_d, n, B, cols) in enumerate(self._distance(U)):
             g = n @ B                                          # (N, n_o)
             cU[:, 2 * i, cols] = g
             cU[:, 2 * i + 1, cols] = -g
