@@ -70,7 +70,9 @@ DEFAULT_OPTIONS = {
     # the constrained optimizer (one run each, 60 iterations): louise converges in 44
     # iterations (cost 115.813) against 52 (117.606); walk is at cost 206.9 after 40
     # iterations against 369.8 -- a moving start violates the tension floor and spends its
-    # first iterations in the barrier's feasibility phase.
+    # first iterations in the barrier's feasibility phase. (Numbers measured before the
+    # free strings' followed paths were smoothed in the cost, docs/constraints.md §6:
+    # since then louise converges in 20 iterations, the walk in 40.)
     "initial": "held",
 }
 

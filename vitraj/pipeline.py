@@ -21,6 +21,7 @@ from .model.elements import DistanceConstraint
 from .optimize.constraints import DEFAULT_MIN_TENSION, TensionLimit, configuration_limits, stand_limits
 from .optimize.cost import TrackingCost, kinematic_acceleration_weights
 from .optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
+from .optimize.free_paths import smooth_free_path
 
 
 def models_dir() -> Path:
@@ -229,19 +230,33 @@ class TrackingRun:
     problem: object = None
 
 
-def tracking_cost(system, desired, weights=None) -> TrackingCost:
+def tracking_cost(system, desired, weights=None, smooth_free=True) -> TrackingCost:
     """The discrete tracking cost of :func:`tracking_problem`: the quadrature
     (:meth:`~vitraj.optimize.cost.TrackingCost.quadrature`) of the running cost with
-    the per-second :class:`Weights` ``weights`` on ``system``'s step."""
+    the per-second :class:`Weights` ``weights`` on ``system``'s step.
+
+    With ``smooth_free`` (default) the desired paths of the *free* kinematic
+    configurations (``~desired.mapped``: values the method chose, e.g. string origins
+    following their hooks) are replaced by the minimizer of the cost's own terms for
+    each alone (:func:`vitraj.optimize.free_paths.smooth_free_path`,
+    docs/constraints.md §6): the kinematic-acceleration weight then smooths the strings
+    instead of asking them to reproduce the capture's jitter. Constant paths (every
+    mapping's free nominal) are left exactly as they are."""
     weights = Weights() if weights is None else weights
     model = system.model
-    Xd, Ud = desired_states(system, desired.q)
     wq = weights.configuration_weights(model, desired)
     D, K = list(model.dynamic_names), list(model.kinematic_names)
     w_rate = Weights._per_name(weights.dynamic_rate, D, "dynamic_rate")
     wv = Weights._per_name(weights.kinematic_velocity, K, "kinematic_velocity")
     wu = Weights._per_name(weights.input, list(model.input_names) + K, "input")
     wa = Weights._per_name(weights.kinematic_acceleration, K, "kinematic_acceleration")
+    qd = np.array(desired.q, dtype=float)
+    if smooth_free:
+        mapped = np.zeros(model.nq, bool) if desired.mapped is None else np.asarray(desired.mapped, bool)
+        for i, j in enumerate(system.K):
+            if not mapped[j]:
+                qd[:, j] = smooth_free_path(qd[:, j], system.dt, wq[j] + wu[model.nu + i], wv[i], wa[i])
+    Xd, Ud = desired_states(system, qd)
     Q = np.diag(np.concatenate([wq, w_rate, wv]))
     R = np.diag(wu)
     if np.any(wa != 0):
