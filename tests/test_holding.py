@@ -188,3 +188,34 @@ def test_bad_input(arm):
     no_strings = load_model(MODELS / "pendulum.toml")
     with pytest.raises(ValueError, match="has no strings"):
         hold_pose(no_strings, np.zeros(no_strings.nq))
+
+
+def test_walk_first_pose_leaves_the_saddle_for_a_stable_balance(puppet):
+    """The real walk clip read from 0.0083 s (the README's command): the nearest
+    balance is a saddle, and the stability-penalized solve from it lands on another
+    saddle; hold_pose then leaves it down its unstable mode, both ways, and finds a
+    stable one. Checked by simulation, as a puppeteer would: pushed by 1e-4 rad, the
+    held pose stays within 1e-3 for 1.5 s, the saddle falls away by more than 0.1."""
+    import vitraj
+    from vitraj.dynamics.vi import project_configuration
+
+    root = Path(__file__).resolve().parents[1]
+    desired = vitraj.Desired.from_animation(root / "tests/data/bvh/walk.bvh",
+                                            root / "models/walk_marionette3d.retarget.toml", puppet, dt=0.01,
+                                            duration=0.5, start=0.0083)
+    held, _ = hold_start(puppet, desired, margin=0.2)
+    saddle = hold_pose(puppet, desired.q[0], weights=desired.weights, margin=0.2, stable_only=False)
+    assert held.held and held.stable and min(held.tensions.values()) >= 0.2 - 1e-9
+    assert not saddle.stable and saddle.stiffness < -0.1
+    vi = MidpointVI(puppet, 0.01)
+    D = puppet.dynamic_indices
+    push = 1e-4 * np.random.default_rng(0).standard_normal(len(D))
+
+    def deviation(q):
+        q1 = q.copy()
+        q1[D] += push
+        tr = vi.simulate(project_configuration(puppet, q1), 150)
+        return np.abs(tr.q[-1, D] - q[D]).max()
+
+    assert deviation(held.q) < 1e-3
+    assert deviation(saddle.q) > 0.1

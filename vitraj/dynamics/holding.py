@@ -323,10 +323,11 @@ def _initial_x(problem, q, margin):
     return np.concatenate([q[problem.free], T, lam[problem.other]])
 
 
-def _tangent_stiffness(model, q, lam):
+def _tangent_stiffness(model, q, lam, vectors=False):
     """Eigenvalues (ascending) of the constrained potential's Hessian
     ``-(Lqq + Σ λ_c D2h_c)`` over the dynamic configurations, on the tangent space of
-    the constraints (kinematic configurations held), eq. (12)."""
+    the constraints (kinematic configurations held), eq. (12); with ``vectors`` also
+    the modes, as columns over the dynamic configurations."""
     D = model.dynamic_indices
     k = model.kernels()
     H = -(k.lag2(q, np.zeros_like(q))["Lqq"] + (np.einsum("c,cij->ij", lam, k.con2(q)["D2h"]) if model.nc else 0.0))
@@ -338,7 +339,10 @@ def _tangent_stiffness(model, q, lam):
     else:
         N = np.eye(len(D))
     if N.shape[1] == 0:
-        return np.zeros(0)
+        return (np.zeros(0), np.zeros((len(D), 0))) if vectors else np.zeros(0)
+    if vectors:
+        ev, V = np.linalg.eigh(N.T @ H @ N)
+        return ev, N @ V
     return np.linalg.eigvalsh(N.T @ H @ N)
 
 
@@ -349,6 +353,9 @@ def _tangent_stiffness(model, q, lam):
 NEUTRAL = 1e-5
 #: Largest equilibrium residual [N m or N] of a held pose (gravity forces are ~1 N m).
 BALANCE_TOL = 1e-6
+#: Displacement [rad or m, largest entry] along an unstable balance's unstable mode from
+#: which :func:`hold_pose` looks again for a stable one.
+UNSTABLE_STEP = 0.2
 
 
 def _stability(model, q, lam):
@@ -589,10 +596,26 @@ def hold_pose(model, q_desired, *, weights=None, margin: float = 0.1, fix_pose: 
         #    well (eq. (12)), from where we are
         full = full_problem(True)
         T = np.array([-2.0 * q_new[s_.length] * lam[s_.row] for s_ in strings])
+        saddle = (q_new, lam)
         x = _solve(full, np.concatenate([q_new[full.free], np.maximum(T, margin), lam[full.other]]), margin)
         q_new, _, lam = full.unpack(x)
         q_new, lam = _polish(model, q_new, lam)
         exact = False
+        if not _stability(model, q_new, lam)[0]:
+            # still a saddle: leave it down its unstable mode, both ways, and keep the
+            # stable balance nearest the desired pose (docs/motion-capture.md, "String-held start")
+            found = []
+            ev, modes = _tangent_stiffness(model, *saddle, vectors=True)
+            for sign in (1.0, -1.0):
+                q_try = saddle[0].copy()
+                q_try[D] += sign * UNSTABLE_STEP * modes[:, 0] / np.abs(modes[:, 0]).max()
+                x = _solve(full, _initial_x(full, q_try, margin), margin)
+                q_t, _, lam_t = full.unpack(x)
+                q_t, lam_t = _polish(model, q_t, lam_t)
+                if _stability(model, q_t, lam_t)[0]:
+                    found.append((float(np.sum(w[D] * (q_t[D] - q_desired[D]) ** 2)), q_t, lam_t))
+            if found:
+                _, q_new, lam = min(found, key=lambda f: f[0])
     E, h, _, _ = fixed.equilibrium(q_new, lam)
     residual = float(max(np.abs(E).max(), np.abs(h).max() if len(h) else 0.0))
     tensions = _tensions(model, strings, q_new, lam)
