@@ -59,6 +59,7 @@ def test_bad_clips_and_spans_are_one_line_errors(tmp_path, capsys):
         (["--retarget", str(DATA / "wave_arm.retarget.toml"), "--mapping", "models/waving_arm.map.toml"],
          "--retarget replaces --mapping"),
         (["--method", "continuous", "--hold", "0.1"], "--hold works with --method discrete"),
+        (["--follow"], "--follow needs a string-held start (--hold N)"),
     ]
     for extra, message in cases:
         assert main(base + extra) == 2, extra

@@ -107,6 +107,9 @@ BAD = [  # (id, top-level lines, table lines, message)
      "bad.problem.toml: initial.pose: a string-held start (\"hold\") works with method = \"discrete\""),
     ("pose", "", '[initial]\npose = "held"\n',
      "bad.problem.toml: initial.pose: 'held' is not one of: auto, desired, hold"),
+    ("follow", "", '[initial]\nfollow = true\n',
+     "bad.problem.toml: initial.follow: string origins follow their hooks from a string-held start"),
+    ("follow type", "", '[initial]\npose = "hold"\nfollow = "yes"\n', "bad.problem.toml: initial.follow: expected"),
     ("table", "weights = 3\n", "", "bad.problem.toml: weights: expected a table, got 3"),
     ("syntax", "dt = = 1\n", "", "bad.problem.toml:2: invalid TOML"),
 ]
@@ -162,3 +165,28 @@ def test_run_time_checks_are_located(tmp_path, capsys):
     assert main(["optimize", "--problem", str(bad), "--out", str(tmp_path / "o"), "-q"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("vitraj optimize: error: ") and "broken.problem.toml:2: invalid TOML" in err
+
+
+def test_shipped_motion_capture_problems_follow_their_hooks():
+    """experiments/problems/*.problem.toml (the real clips as experiments/mocap_real.py
+    runs them) load, ask for a following string-held start, and that reaches
+    hold_start: with follow the free origins of the run's desired trajectory travel
+    with the walking performer (the run's desired trajectory, max_iter 0)."""
+    import numpy as np
+
+    import vitraj
+
+    root = MODELS.parent
+    for clip in ("walk", "louise"):
+        p = load_problem(root / "experiments" / "problems" / f"{clip}_marionette3d.problem.toml")
+        assert p["initial.pose"] == "hold" and p["initial.follow"] is True and p["constraints.min_tension"] == 0.1
+    p = load_problem(root / "experiments" / "problems" / "walk_marionette3d.problem.toml")
+    moved = {}
+    for follow in (True, False):
+        res = vitraj.run(p.with_overrides({"optimizer.max_iter": 0, "animation.duration": 0.5,
+                                           "initial.follow": follow}))
+        q = res.run.desired.q
+        model = res.run.model
+        ox = [model.config_names.index(n) for n in ("head_string_x", "back_string_x")]
+        moved[follow] = float(np.ptp(q[:, ox], axis=0).max())
+    assert moved[False] == 0.0 and moved[True] > 0.1     # the walk travels 0.8 m/s: 0.4 m in 0.5 s

@@ -217,7 +217,7 @@ def prepare_kernels(model, method="discrete", say=None) -> float:
 
 
 def _settings(method, dt, weights, constraints, schedule, initial, hold, max_iter, atol, rtol, integrator_tol,
-              barrier, continuous):
+              barrier, continuous, follow=None):
     """The problem tables of :func:`track`'s arguments (None: the problem default)."""
     raw = {"method": method, "dt": dt}
     if isinstance(weights, Weights):
@@ -227,7 +227,7 @@ def _settings(method, dt, weights, constraints, schedule, initial, hold, max_ite
     for k, v in (constraints or {}).items():
         cons[k] = "none" if v is None else v
     raw["constraints"] = cons
-    raw["initial"] = {"pose": initial, "hold": hold}
+    raw["initial"] = {"pose": initial, "hold": hold, "follow": follow}
     opt = {"schedule": _schedule_value(schedule), "max_iter": max_iter, "atol": atol, "rtol": rtol,
            "integrator_tol": integrator_tol}
     raw["optimizer"] = {k: v for k, v in opt.items() if v is not None}
@@ -257,8 +257,8 @@ def _validate_settings(raw: dict, source: str) -> dict:
 
 
 def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="auto", method="discrete",
-          initial="auto", hold=None, max_iter=100, atol=None, rtol=None, integrator_tol=None, barrier=None,
-          continuous=None, observers=(), say=None) -> Result:
+          initial="auto", hold=None, follow=None, max_iter=100, atol=None, rtol=None, integrator_tol=None,
+          barrier=None, continuous=None, observers=(), say=None) -> Result:
     """Optimize ``model`` to track ``desired``.
 
     Parameters
@@ -281,6 +281,10 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
         string-held start whose strings pull at least ``hold`` [N].
     hold : float, optional
         That tension floor [N] (default 0.1 N, the problem default ``initial.hold``).
+    follow : bool, optional
+        With ``initial="hold"``, the free string origins' desired paths travel with
+        their hooks across the ground (:func:`~vitraj.dynamics.holding.hold_start`
+        ``follow``; default False, the problem default ``initial.follow``).
     max_iter, atol, rtol : the PRONTO loop's (:func:`~vitraj.optimize.pronto.optimize`)
     integrator_tol : the midpoint VI's Newton tolerance
     barrier : dict, optional
@@ -314,7 +318,7 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
     elif abs(float(dt) - step) > 1e-9 * step:
         raise ValueError(f"dt = {dt} s differs from the desired trajectory's step {step:g} s")
     raw = _settings(method, float(dt), weights, constraints, schedule, initial, hold, max_iter, atol, rtol,
-                    integrator_tol, barrier, continuous)
+                    integrator_tol, barrier, continuous, follow)
     settings = _validate_settings(raw, "vitraj.track")
     return _execute(model, Desired._of(desired), settings, observers=observers, say=say)
 
@@ -359,7 +363,8 @@ def _execute(model, desired, settings, *, observers=(), say=None, model_path=Non
     if settings["initial"]["pose"] == "hold" and q0 is None:
         from .dynamics.holding import hold_start
 
-        held, desired = hold_start(model, desired, margin=settings["initial"]["hold"])
+        held, desired = hold_start(model, desired, margin=settings["initial"]["hold"],
+                                   follow=settings["initial"]["follow"])
         desired = Desired._of(desired)
         if say:
             say(f"string-held start: {held.message}")

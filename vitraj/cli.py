@@ -179,6 +179,10 @@ def optimize_problem(args):
     if args.hold is not None:
         values.update({"initial.pose": "hold", "initial.hold": args.hold})
         labels.update({"initial.pose": "--hold", "initial.hold": "--hold"})
+    if args.follow:
+        if args.hold is None and base["initial.pose"] != "hold":
+            raise UsageError("--follow needs a string-held start (--hold N)")
+        values["initial.follow"], labels["initial.follow"] = True, "--follow"
     # options that do not go together, named by their flags
     if args.retarget and args.mapping:
         raise UsageError("--retarget replaces --mapping: give one of them")
@@ -325,6 +329,9 @@ def build_parser():
     s.add_argument("--hold", type=nonneg_newtons, default=None, metavar="N",
                    help="string-held start: place the strings so that they hold the first pose at rest, "
                         "each pulling at least N newtons")
+    s.add_argument("--follow", action="store_true",
+                   help="with --hold: the strings' desired origins travel with their hooks across the ground "
+                        "(a walking marionette)")
     s.add_argument("--max-iter", type=nonneg_int, default=None, help="iteration limit (default 100)")
     s.add_argument("--stand", metavar="FILE|none",
                    help="stand file: keep the string inputs within its axis limits (at 95%%), so that "

@@ -78,7 +78,7 @@ DEFAULTS = {
     "weights": {"tracking_rate": 100.0, "configurations": {}, "dynamic_rate": 0.1, "kinematic_velocity": 1.0,
                 "input": 0.1, "kinematic_acceleration": 0.1, "terminal": 0.01},
     "constraints": {"min_tension": "auto", "stand": "auto", "joint_limits": True},
-    "initial": {"pose": "auto", "hold": 0.1},
+    "initial": {"pose": "auto", "hold": 0.1, "follow": False},
     "optimizer": {"schedule": "auto", "max_iter": 100, "atol": float(_LOOP_DEFAULTS.get("atol", 1e-9)),
                   "rtol": float(_LOOP_DEFAULTS.get("rtol", 1e-8)), "integrator_tol": 1e-11},
     "barrier": dict(_BARRIER_DEFAULTS),
@@ -292,7 +292,11 @@ def _validate(data: dict, origins: _Origins, base: Path) -> dict:
 
     i = tables["initial"]
     init = out["initial"] = {"pose": c.string(i, "pose", "initial", default="auto", choices=INITIAL_POSES),
-                             "hold": c.number(i, "hold", "initial", DEFAULTS["initial"]["hold"], nonneg=True)}
+                             "hold": c.number(i, "hold", "initial", DEFAULTS["initial"]["hold"], nonneg=True),
+                             "follow": c.boolean(i, "follow", "initial", default=False)}
+    if init["follow"] and init["pose"] != "hold":
+        raise c.error("initial.follow", "string origins follow their hooks from a string-held start: "
+                                        "set pose = \"hold\"")
     if init["pose"] == "hold" and method != "discrete":
         raise c.error("initial.pose", "a string-held start (\"hold\") works with method = \"discrete\"")
 
