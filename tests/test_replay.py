@@ -39,6 +39,18 @@ def test_replay_estimates_the_true_discretization_error(dt):
     assert check.max_error["theta"] == check.worst and check.rms_error["theta"] < check.worst
 
 
+def test_start_growth_of_the_upright_pendulum_is_cosh():
+    """The pendulum balanced upright (an unstable equilibrium, theta = pi at rest): a
+    small change of the start grows as cosh(w t), w = sqrt(g / l), so over 1 s the
+    growth is cosh(sqrt(9.8)) = 11.5 (linearized motion, exact to O(dt^2) and
+    O(1e-6)); hanging at rest and released at 1 rad it stays of order 1."""
+    sysd, traj = _pendulum_error(0.01, T=1.0, theta0=np.pi)
+    check = replay_finer(sysd, traj, factor=4)
+    assert check.start_growth == pytest.approx(np.cosh(np.sqrt(9.8)), rel=1e-2)
+    hanging = replay_finer(*_pendulum_error(0.01, T=4.0, theta0=1.0), factor=4)
+    assert 0.5 < hanging.start_growth < 3.0
+
+
 def test_replay_error_is_second_order():
     errors = [replay_finer(*_pendulum_error(dt)).worst for dt in (0.04, 0.02)]
     assert 3.5 < errors[0] / errors[1] < 4.5
@@ -76,3 +88,24 @@ def test_linearization_at_a_singular_pose_names_it():
     traj = sysd.from_trajectory(vi.simulate(straight, 5))  # rests there: the VI needs no solve
     with pytest.raises(SingularStepError, match="string"):
         sysd.linearize_full(traj)
+
+
+def test_cli_warning_names_the_motions_sensitivity(capsys):
+    """`vitraj optimize` warns when the finer replay differs by more than 0.02: for the
+    step when the start's growth is small, for the motion's sensitivity when it is
+    large (then a smaller --dt is no cure), and not at all below 0.02."""
+    import types
+
+    from vitraj.cli import _say_replay
+    from vitraj.dynamics.replay import ReplayCheck
+
+    args = types.SimpleNamespace(quiet=True)
+    for growth, worst, needle in ((1.1, 0.5, "the time step 0.01 s is too coarse"),
+                                  (3.6e4, 1.9, "grows 3.6e+04-fold over the run"), (3.6e4, 0.01, None)):
+        check = ReplayCheck(0.01, 0.001, max_error={"elbow": worst}, worst=worst, start_growth=growth)
+        _say_replay(args, check)
+        err = capsys.readouterr().err
+        if needle is None:
+            assert err == ""
+        else:
+            assert err.count("\n") == 1 and needle in err and err.startswith("warning: replayed on a 0.001 s step")

@@ -288,11 +288,21 @@ def _say_replay(args, replay, tolerance=0.02):
         return
     line = (f"replayed on a {replay.replay_dt:g} s step, the configurations differ by up to "
             f"{replay.worst:.3g} ({worst})")
-    if replay.worst > tolerance:
+    growth = getattr(replay, "start_growth", float("nan"))
+    if replay.worst > tolerance and growth >= SENSITIVE_GROWTH:
+        print(f"warning: {line}, more than {tolerance:g}: the motion is sensitive, a change of 1e-6 in its start "
+              f"grows {growth:.2g}-fold over the run, so a smaller --dt reduces this only as dt^2 and the "
+              "inputs played open loop drift as much (result.json: discretization)", file=sys.stderr)
+    elif replay.worst > tolerance:
         print(f"warning: {line}, more than {tolerance:g}: the time step {replay.dt:g} s is too coarse for "
               "this motion (result.json: discretization); try a smaller --dt", file=sys.stderr)
     else:
         _say(args, line)
+
+
+#: ``start_growth`` (vitraj.dynamics.replay) from which the replay's warning names the
+#: motion's sensitivity rather than the step alone
+SENSITIVE_GROWTH = 100.0
 
 
 def cmd_play(args, rest):

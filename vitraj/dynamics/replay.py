@@ -20,6 +20,19 @@ The replay keeps what the inputs mean physically:
 With error ``O(dt^2)`` of the coarse trajectory and ``O((dt/factor)^2)`` of the replay,
 the difference estimates the coarse trajectory's discretization error (to about
 ``1/factor^2`` of itself).
+
+Both errors are amplified by the motion's own sensitivity to its start: a marionette
+swinging freely can magnify a small difference many times over a few seconds, and then
+the finer step's difference is large although each step is accurate.
+:func:`replay_finer` also measures that amplification, ``start_growth``: the largest
+deviation over the run of the trajectory replayed at its own step from a start whose
+dynamic configurations are moved by ``1e-6`` (two random directions, projected back onto
+the constraints), divided by ``1e-6``. A growth near 1 means the replay's difference is
+the step's; a growth of ``G`` means a step ``sqrt(G)`` times smaller is needed for the
+same difference, and that any small disturbance of the real marionette (its start, the
+stand's timing) grows as much when the inputs are played open loop. Measured
+(docs/motion-capture.md §3): the bundled wave 1.1, the real walk 360, the real louise
+clip 3.6e4.
 """
 
 from __future__ import annotations
@@ -30,7 +43,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from .strings import string_tensions
-from .vi import ConvergenceError, MidpointVI
+from .vi import ConvergenceError, MidpointVI, project_configuration
 
 __all__ = ["ReplayCheck", "replay_finer"]
 
@@ -52,6 +65,10 @@ class ReplayCheck:
         Per string: the smallest tension of the replay [N] (steps after the first).
     failed : str
         Empty, or why the replay could not be completed.
+    start_growth : float
+        How many times a ``1e-6`` change of the start's dynamic configurations grows
+        over the run at the trajectory's own step (module docstring; nan when that
+        replay failed).
     trajectory : Trajectory or None
         The replay itself (:meth:`MidpointVI.simulate`'s), e.g. to evaluate a cost on it.
     """
@@ -63,12 +80,36 @@ class ReplayCheck:
     worst: float = float("nan")
     min_tension: dict = field(default_factory=dict)
     failed: str = ""
+    start_growth: float = float("nan")
     trajectory: object = field(default=None, repr=False)
 
     def as_dict(self) -> dict:
         return {"dt": self.dt, "replay_dt": self.replay_dt, "max_error": self.max_error,
                 "rms_error": self.rms_error, "worst": self.worst, "min_tension_N": self.min_tension,
-                "failed": self.failed}
+                "failed": self.failed, "start_growth": self.start_growth}
+
+
+#: size of the start's change whose growth :func:`replay_finer` measures [rad or m]
+START_CHANGE = 1e-6
+
+
+def _start_growth(system, q, p, rho, u, dq0, seeds=(0, 1)) -> float:
+    """``start_growth`` of :class:`ReplayCheck`: replays at the trajectory's own step
+    from starts moved by ``START_CHANGE`` (the largest entry) along random directions."""
+    m, vi, D = system.model, system.vi, system.D
+    N = len(rho)
+    growth = 0.0
+    for seed in seeds:
+        d = np.random.default_rng(seed).standard_normal(len(D))
+        q0 = q[0].copy()
+        q0[D] += START_CHANGE * d / np.abs(d).max()
+        try:
+            q0 = project_configuration(m, q0)
+            tr = vi.simulate(q0, N, rho=rho, u=u, dq0=dq0, p0=p[0])
+        except ConvergenceError:
+            return float("nan")
+        growth = max(growth, float(np.abs(tr.q[:, D] - q[:, D]).max()) / START_CHANGE)
+    return growth
 
 
 def replay_finer(system, traj, factor: int = 10) -> ReplayCheck:
@@ -102,6 +143,9 @@ def replay_finer(system, traj, factor: int = 10) -> ReplayCheck:
         out.max_error[name] = float(np.abs(err[:, j]).max())
         out.rms_error[name] = float(np.sqrt(np.mean(err[:, j] ** 2)))
     out.worst = max(out.max_error.values(), default=0.0)
+    dq0_coarse = np.zeros(m.nq)                     # the state's own kinematic velocities v_0
+    dq0_coarse[K] = traj.X[0, system.nq + system.nd:]
+    out.start_growth = _start_growth(system, q, p, traj.U[:, system.nu:], traj.U[:, :system.nu], dq0_coarse)
     for name, T in string_tensions(m, fine_traj.q, fine_traj.lam, fine.dt).items():
         out.min_tension[name] = float(T[1:].min()) if len(T) > 1 else float("nan")
     return out
