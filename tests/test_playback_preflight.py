@@ -10,6 +10,7 @@ from vitraj.playback.preflight import (
     PHASE_RAMP_IN,
     PHASE_RAMP_OUT,
     PreflightError,
+    boundary_state,
     build_plan,
     check_limits,
     prepare_sequence,
@@ -123,3 +124,55 @@ def test_stand_and_result_variables_must_match(tmp_path, stand):
     r = load_result(save_result(tmp_path / "r3.npz", t, q, ["x1", "L1", "x9"], ["x1", "L1", "x9"]))
     with pytest.raises(PreflightError, match=r"stand axes drive \['x2', 'L2'\]"):
         prepare_sequence(r, stand)
+
+
+ARM_STAND = Path(__file__).resolve().parents[1] / "models" / "stand_marionette_arm.toml"
+
+
+def _arm_result(tmp_path, string_x, dt=0.01):
+    """A marionette-arm result whose carriage follows ``string_x`` (winch still)."""
+    from vitraj.playback.result import save_result
+
+    n = len(string_x)
+    q = np.zeros((n, 4))
+    q[:, 2], q[:, 3] = string_x, 2.5
+    return load_result(save_result(tmp_path / "arm.npz", np.arange(n) * dt, q,
+                                   ["shoulder", "elbow", "string_x", "string_length"], ["string_x", "string_length"]))
+
+
+def test_boundary_state_of_a_constant_acceleration_is_exact():
+    # x(t) = 0.3 + 0.7 t - 2.5 t^2 sampled at h: velocity 0.7 - 5 t, acceleration -5 at both ends
+    h = 0.01
+    t = np.arange(12) * h
+    x = (0.3 + 0.7 * t - 2.5 * t**2)[:, None]
+    v0, a0 = boundary_state(x, h)
+    vn, an = boundary_state(x, h, end=True)
+    assert v0[0] == pytest.approx(0.7, abs=1e-10) and a0[0] == pytest.approx(-5.0, abs=1e-8)
+    assert vn[0] == pytest.approx(0.7 - 5 * t[-1], abs=1e-10) and an[0] == pytest.approx(-5.0, abs=1e-8)
+
+
+def test_plan_joins_a_sequence_that_starts_and_ends_at_full_acceleration(tmp_path):
+    # The carriage follows x(t) = 1 + 10.5 t^2 - 100/3 t^3 for 0.21 s: its second differences
+    # x''(t_k) = 21 - 200 t_k are 19 (95 % of the 20 m/s^2 limit, as the optimizer keeps them)
+    # at the second sample down to -19 at the last but one, every sample within the limits;
+    # the curve's own acceleration at its ends is 21 and -21, beyond the limit, and a ramp meeting it
+    # (the spline's end derivative, which reproduces a cubic) left the plan refused at the
+    # junction (e.g. `vitraj optimize --animation` of a 1 s gesture, winch -15.26 m/s^2 > 15).
+    stand = load_stand(ARM_STAND)
+    t = np.arange(22) * 0.01
+    r = _arm_result(tmp_path, 1 + 10.5 * t**2 - 100 / 3 * t**3)
+    seq = prepare_sequence(r, stand)
+    second = np.diff(seq.x[:, 0], 2) / seq.h**2
+    np.testing.assert_allclose(second, 21 - 200 * t[1:-1], atol=1e-6)  # the samples' own, within 20
+    present = np.array([0.5, 2.53])
+    plan = build_plan(seq, stand, present)
+    ps = plan.play_start
+    np.testing.assert_array_equal(plan.x[ps:ps + len(seq.x)], seq.x)
+    x = np.vstack([present, plan.x])
+    vel, acc = np.diff(x, axis=0) / plan.h, np.diff(x, 2, axis=0) / plan.h**2
+    assert np.all(np.abs(vel) <= stand.velocity_max * (1 + 1e-9))
+    assert np.all(np.abs(acc) <= stand.acceleration_max * (1 + 1e-9))
+    # the ramps meet the samples' boundary state (second differences 19 and -19), not the
+    # curve's (21 and -21), and the junctions are within the limit
+    assert seq.a[0] == pytest.approx(19.0, abs=1e-6) and seq.a_end[0] == pytest.approx(-19.0, abs=1e-6)
+    assert abs(acc[ps, 0]) <= 20 and abs(acc[ps + len(seq.x) - 1, 0]) <= 20

@@ -14,6 +14,15 @@
    where the sequence's own boundary state needs more, or no shorter-margin
    ramp exists).  The whole plan is checked once more.
 
+The sequence's boundary state, which a ramp meets, is that of its samples
+(:func:`boundary_state`), not the spline's derivatives at its ends: a not-a-knot
+spline extrapolates its end curvature, and where a sequence starts or ends with a
+large acceleration (a string that starts to move at full acceleration at ``t0``)
+the spline's end acceleration can lie beyond the limit although every sample's
+finite difference is within it, and then no ramp meeting it passes the plan's
+check at the junction.  Each ramp is checked with the sequence's neighbouring
+samples, as the plan is.
+
 Limits are checked on the discrete sequence with finite differences at its own
 step ``h``: velocity ``(x[j+1]-x[j])/h``, acceleration
 ``(x[j+1]-2x[j]+x[j-1])/h**2``.  Values are in wire (axis) order, metres.
@@ -30,7 +39,7 @@ from .result import PlaybackResult
 from .stand import Stand
 
 __all__ = ["LimitViolation", "PreflightError", "check_limits", "Sequence", "Plan",
-           "prepare_sequence", "build_plan", "quintic", "ramp",
+           "prepare_sequence", "boundary_state", "build_plan", "quintic", "ramp",
            "PHASE_RAMP_IN", "PHASE_PLAY", "PHASE_RAMP_OUT"]
 
 PHASE_RAMP_IN, PHASE_PLAY, PHASE_RAMP_OUT = 0, 1, 2
@@ -153,7 +162,8 @@ class Sequence:
     x : ndarray, shape (M, n_axes)
         Set-points, metres, wire order.
     v, a : ndarray, shape (n_axes,)
-        Velocity and acceleration of the spline at the first sample.
+        Velocity and acceleration at the first sample, of the samples
+        (:func:`boundary_state`).
     v_end, a_end : ndarray, shape (n_axes,)
         The same at the last sample.
     """
@@ -213,8 +223,44 @@ def prepare_sequence(result: PlaybackResult, stand: Stand,
     v = check_limits(x, h, stand, t0=t0, where=f"resampled to {rate:g} Hz")
     if v:
         raise _refuse(v, f"{src}: refused")
-    return Sequence(h=h, t=t, x=x, v=spline(t0, 1), a=spline(t0, 2),
-                    v_end=spline(tn, 1), a_end=spline(tn, 2))
+    v0, a0 = boundary_state(x, h)
+    vn, an = boundary_state(x, h, end=True)
+    return Sequence(h=h, t=t, x=x, v=v0, a=a0, v_end=vn, a_end=an)
+
+
+def boundary_state(x: np.ndarray, h: float, end: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and acceleration at the first (or last) sample of a sequence, such
+    that a curve meeting them continues the samples' own finite differences.
+
+    With ``A = (x_0 - 2 x_1 + x_2) / h^2``, the first second difference (within the
+    limits when the sequence is), the state at ``x_0`` is ``a = A`` and
+    ``v = (x_1 - x_0) / h - A h / 2``: a curve through ``x_0`` with this velocity,
+    acceleration and jerk ``j`` passes ``x_{-1} = x_0 - v h + A h^2 / 2 - j h^3 / 6``,
+    so the second difference across the junction is ``A - j h / 6``, the sequence's
+    own first acceleration up to the curve's jerk. At the last sample the mirror image
+    (``A`` the last second difference, ``v = (x_M - x_{M-1}) / h + A h / 2``). A
+    sequence of two samples has ``a = 0`` and the one velocity it has.
+
+    Parameters
+    ----------
+    x : ndarray, shape (M, n_axes)
+        Samples, metres, at step ``h``; ``M >= 2``.
+    h : float
+        Step, s.
+    end : bool
+        The state at the last sample instead of the first.
+
+    Returns
+    -------
+    v, a : ndarray, shape (n_axes,)
+        m/s, m/s^2.
+    """
+    x = np.asarray(x, dtype=float)
+    if end:
+        x = x[::-1]
+    a = (x[0] - 2 * x[1] + x[2]) / h**2 if len(x) >= 3 else np.zeros(x.shape[1])
+    v = (x[1] - x[0]) / h - 0.5 * a * h
+    return (-v, a) if end else (v, a)
 
 
 def quintic(p0, v0, a0, p1, v1, a1, T: float, s: np.ndarray) -> np.ndarray:
@@ -243,7 +289,8 @@ def quintic(p0, v0, a0, p1, v1, a1, T: float, s: np.ndarray) -> np.ndarray:
 
 
 def ramp(p0, v0, a0, p1, v1, a1, h: float, stand: Stand,
-         min_duration: float = 0.1, max_duration: float = 120.0) -> np.ndarray:
+         min_duration: float = 0.1, max_duration: float = 120.0, *,
+         before=None, after=None) -> np.ndarray:
     """Shortest quintic ramp (on the command grid) within ``ramp_margin`` of the limits.
 
     The margin is relaxed to the full limit where the boundary velocity or
@@ -261,6 +308,15 @@ def ramp(p0, v0, a0, p1, v1, a1, h: float, stand: Stand,
     stand : Stand
     min_duration, max_duration : float
         Shortest and longest ramp, s.
+    before, after : array_like, shape (n_axes,), optional
+        The set-point played just before the ramp's start and just after its end
+        (the sequence's neighbouring sample), so that the velocity and acceleration
+        across each junction are checked as the plan is: by finite differences of
+        the samples actually sent. Default: ``before`` extrapolated from ``p0, v0,
+        a0`` (a Taylor step back), ``after`` none (nothing follows). A quintic
+        matches the boundary state only to first order in ``h`` in its samples: at
+        a boundary acceleration near the limit, the finite difference across the
+        junction can exceed it for some durations, which this check rejects.
 
     Returns
     -------
@@ -276,7 +332,7 @@ def ramp(p0, v0, a0, p1, v1, a1, h: float, stand: Stand,
     """
     f = stand.ramp_margin
     for margin in (f, 1.0) if f < 1.0 else (f,):
-        x = _ramp_within(p0, v0, a0, p1, v1, a1, h, stand, margin, min_duration, max_duration)
+        x = _ramp_within(p0, v0, a0, p1, v1, a1, h, stand, margin, min_duration, max_duration, before, after)
         if x is not None:
             return x
     raise PreflightError(f"no ramp of at most {max_duration:g} s within the limits from "
@@ -284,8 +340,12 @@ def ramp(p0, v0, a0, p1, v1, a1, h: float, stand: Stand,
                          "limits)")
 
 
-def _ramp_within(p0, v0, a0, p1, v1, a1, h, stand, f, min_duration, max_duration):
-    """The shortest ramp on the grid within a fraction ``f`` of the limits, or None."""
+def _ramp_within(p0, v0, a0, p1, v1, a1, h, stand, f, min_duration, max_duration, before=None, after=None):
+    """The shortest ramp on the grid within a fraction ``f`` of the limits (checked
+    with the samples ``before`` and ``after`` it, :func:`ramp`), or None."""
+    if before is None:
+        before = np.asarray(p0, float) - np.asarray(v0, float) * h + 0.5 * np.asarray(a0, float) * h**2
+    tail = np.empty((0, len(np.atleast_1d(p0)))) if after is None else np.atleast_2d(np.asarray(after, float))
     d = np.abs(np.asarray(p1, float) - np.asarray(p0, float))
     # the ramp may use a fraction f of each limit, or all of it where a boundary
     # state (from the already-checked sequence) itself needs more than f
@@ -300,9 +360,8 @@ def _ramp_within(p0, v0, a0, p1, v1, a1, h, stand, f, min_duration, max_duration
         n = int(round(T / h))
         s = np.arange(1, n + 1) * h
         x = quintic(p0, v0, a0, p1, v1, a1, T, s)
-        # include the state before the ramp: positions p0 - v0*h and p0
-        prev = np.vstack([np.asarray(p0, float) - np.asarray(v0, float) * h
-                          + 0.5 * np.asarray(a0, float) * h**2, np.asarray(p0, float), x])
+        # include the samples around the ramp: the one before p0, p0, and the one after p1
+        prev = np.vstack([np.asarray(before, float), np.asarray(p0, float), x, tail])
         ok = (np.all(prev >= stand.position_min - 1e-12)
               and np.all(prev <= stand.position_max + 1e-12)
               and np.all(np.abs(np.diff(prev, axis=0)) / h <= vm * (1 + 1e-6) + 1e-12)
@@ -387,10 +446,14 @@ def build_plan(seq: Sequence, stand: Stand, present: np.ndarray,
     z = np.zeros(stand.n_axes)
     n_settle = max(1, int(round(settle / h)))
     hold_in = np.repeat(present[None], n_settle, axis=0)
-    rin = ramp(present, z, z, seq.x[0], seq.v, seq.a, h, stand)[:-1]  # x[0] is in play
+    # the ramps are checked across their junctions with the sequence's own neighbouring
+    # samples, as the whole plan is below (x[0] is in play)
+    rin = ramp(present, z, z, seq.x[0], seq.v, seq.a, h, stand, before=present,
+               after=seq.x[1] if len(seq.x) > 1 else None)[:-1]
     end = seq.x[-1]
     target = stand.home_or(end)
-    rout = ramp(end, seq.v_end, seq.a_end, target, z, z, h, stand)
+    rout = ramp(end, seq.v_end, seq.a_end, target, z, z, h, stand,
+                before=seq.x[-2] if len(seq.x) > 1 else None)
     hold_out = np.repeat(rout[-1:], n_settle, axis=0)
     x = np.vstack([hold_in, rin, seq.x, rout, hold_out])
     phase = np.concatenate([np.full(len(hold_in) + len(rin), PHASE_RAMP_IN),
