@@ -43,6 +43,9 @@ def test_bad_clips_and_spans_are_one_line_errors(tmp_path, capsys):
     write_bvh(BVH(clip.joints, clip.frame_time, clip.frames[:1]), tmp_path / "one.bvh")
     write_bvh(BVH(clip.joints, clip.frame_time, clip.frames[:0]), tmp_path / "none.bvh")
     (tmp_path / "broken.bvh").write_text("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 zero\n")
+    pose = tmp_path / "pose.anim.toml"  # an animator's single key per channel
+    pose.write_text("[channels.shoulder]\nkeys = [{ time = 0.5, value = 0.5 }]\n"
+                    "[channels.elbow]\nkeys = [{ time = 0.5, value = 1.2 }]\n")
     base = ["optimize", "--no-figures", "-q", "--out", str(tmp_path / "out")]
     cases = [
         (["--duration", "0"], "argument --duration: expected a positive number of seconds, got '0'"),
@@ -60,6 +63,8 @@ def test_bad_clips_and_spans_are_one_line_errors(tmp_path, capsys):
          "--retarget replaces --mapping"),
         (["--method", "continuous", "--hold", "0.1"], "--hold works with --method discrete"),
         (["--follow"], "--follow needs a string-held start (--hold N)"),
+        (["--animation", str(pose)], "pose.anim.toml: the animation lasts 0 s (every key is at 0.5 s); a run "
+                                     "needs keys at two times at least"),
     ]
     for extra, message in cases:
         assert main(base + extra) == 2, extra

@@ -292,6 +292,9 @@ def check_span(animation: Animation, dt: float, duration: float | None = None, *
         raise fail(f"the clip has {n_samples} frame; a run needs at least 2 frames")
     t_start = t0 if start is None else float(start)
     eps = 1e-9 * max(1.0, abs(t1))
+    if t1 - t0 <= eps:  # e.g. every channel keyed once: a pose, not a motion
+        raise fail(f"the animation lasts 0 s (every key is at {t0:g} s); a run needs keys at two times at "
+                   "least: key the pose again at the time it should be held until")
     if not np.isfinite(t_start) or t_start < t0 - eps or t_start >= t1 - eps:
         raise fail(f"start {t_start:g} s is outside the animation ({t0:g} s to {t1:g} s; "
                    f"a run needs at least one step before its end)")
