@@ -97,3 +97,21 @@ def test_default_optimize_keeps_strings_pulling_within_the_stand(tmp_path, capsy
         capsys.readouterr()
         assert main(["optimize", *bad, "--out", str(tmp_path / "c"), "-q"]) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_progress_line_names_what_each_iteration_did():
+    # the notes exactly as the discrete optimizer writes them (default run, iterations 0,
+    # 17 and 24 of `vitraj optimize`; a failed line search that ends a barrier stage; a
+    # quasi-Newton iteration after Newton's model failed)
+    from vitraj.cli import _iteration_notes
+
+    newton = "newton: Gamma_683 = R + B'PB is not positive definite; dynamics curvature scaled by 0.03125"
+    assert _iteration_notes([newton, "kept inside the linearized constraints", "second-order correction (1)"],
+                            "newton") == "  (curvature scaled by 0.03125)"
+    assert _iteration_notes(["kept inside the linearized constraints"], "newton") == ""
+    assert _iteration_notes(["barrier: eps 0.01", newton.replace("0.03125", "0.25")], "newton") == \
+        "  (barrier: eps 0.01; curvature scaled by 0.25)"
+    assert _iteration_notes(["line search failed; barrier: eps 1"], "newton") == \
+        "  (line search failed; barrier: eps 1)"
+    failed = "newton: Gamma_k = R_k + B_k^T P_(k+1) B_k is not positive definite at step k=9"
+    assert _iteration_notes([failed], "quasi-newton") == "  (fallback from newton)"

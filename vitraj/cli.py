@@ -211,7 +211,7 @@ def cmd_optimize(args):
         started.append(rec.time)
         done = len(started)
         left = sum(started) / done * max(max_iter - done, 0)  # at the iteration limit
-        fb = f"  (fallback from {rec.fallbacks[0].split(':')[0]})" if rec.fallbacks else ""
+        fb = _iteration_notes(rec.fallbacks, rec.method)
         _say(args, f"  iter {rec.iteration:3d}  {rec.method:12s}  cost {rec.cost:12.6g}  "
                    f"Dg.z {rec.dgz:11.3e}  step {rec.step:.3g}  backtracks {rec.backtracks}  "
                    f"{rec.time * 1e3:7.1f} ms  (<= {left:.1f} s left){fb}")
@@ -234,6 +234,35 @@ def cmd_optimize(args):
               f"the marionette can do; see {out / 'result.json'} (constraints)", file=sys.stderr)
         return 1
     return 0
+
+
+def _iteration_notes(notes, method) -> str:
+    """The progress line's short account of an iteration's notes
+    (:attr:`~vitraj.optimize.pronto.IterationRecord.fallbacks`) for the ``method`` it
+    used: another method whose model failed (``fallback from newton``), the method's own
+    model made positive definite (``curvature scaled by 0.25``), a barrier stage begun
+    (``barrier: eps 10``) and a failed line search; the full notes are in ``result.npz``
+    (``history_fallbacks``)."""
+    from .optimize.pronto import METHOD_ORDER
+
+    out = []
+    for note in notes:
+        parts = note.split("; ")
+        for part in parts:
+            head = part.split(":")[0]
+            if head in METHOD_ORDER and head != method:
+                item = f"fallback from {head}"
+            elif head == "barrier":
+                item = part
+            elif part.startswith("line search failed"):
+                item = "line search failed"
+            elif part.startswith("dynamics curvature scaled by"):
+                item = part[len("dynamics "):]
+            else:
+                item = None
+            if item and item not in out:
+                out.append(item)
+    return f"  ({'; '.join(out)})" if out else ""
 
 
 def cmd_sweep(args):
