@@ -109,3 +109,25 @@ def test_cli_warning_names_the_motions_sensitivity(capsys):
             assert err == ""
         else:
             assert err.count("\n") == 1 and needle in err and err.startswith("warning: replayed on a 0.001 s step")
+
+
+def test_cli_warns_when_the_finer_replay_goes_slack(capsys):
+    """The optimizer holds the tension floor at its own steps (the step's average
+    tension); on the finer replay a string may pull less, and the CLI says so (the
+    bundled wave: -2.4 N for 9 ms near 2.25 s), naming the string and the floor."""
+    import types
+
+    from vitraj.cli import _say_replay
+    from vitraj.dynamics.replay import ReplayCheck
+
+    args = types.SimpleNamespace(quiet=True)
+    check = ReplayCheck(0.01, 0.001, max_error={"elbow": 0.005}, worst=0.005, min_tension={"string": -2.37},
+                        start_growth=1.1)
+    _say_replay(args, check, floor=0.1)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the string 'string' pulls down to -2.37 N, below the 0.1 N floor" in err
+    check.min_tension = {"string": 0.3}
+    _say_replay(args, check, floor=0.1)
+    _say_replay(args, ReplayCheck(0.01, 0.001, max_error={"elbow": 0.005}, worst=0.005,
+                                  min_tension={"string": -2.37}), floor=None)   # no floor: strings may push
+    assert capsys.readouterr().err == ""

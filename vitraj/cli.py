@@ -226,7 +226,7 @@ def cmd_optimize(args):
     _say_strings(args, meta["strings"])
     _say_constraints(args, meta["constraints"])
     if result.replay is not None:
-        _say_replay(args, result.replay)
+        _say_replay(args, result.replay, floor=meta["constraints"].get("min_tension_N"))
     cons = meta["constraints"]
     if cons["rows"] and not cons["feasible"]:
         worst = ", ".join(f"{k} by {v:.3g}" for k, v in list(cons["worst_violation"].items())[:3])
@@ -305,9 +305,11 @@ def _say_constraints(args, cons):
                    "can do, not what the animation asks")
 
 
-def _say_replay(args, replay, tolerance=0.02):
+def _say_replay(args, replay, tolerance=0.02, floor=None):
     """Report the replay on a finer step; warn (even with --quiet) when the trajectory is
-    further than ``tolerance`` (rad or m) from it, or the replay failed."""
+    further than ``tolerance`` (rad or m) from it, when the replay failed, or when a
+    string pulls less than the run's tension ``floor`` [N] on the finer step (the
+    optimizer holds the floor at its own steps: the step-averaged tension)."""
     if replay.failed:
         print(f"warning: replaying the inputs on a {replay.replay_dt:g} s step failed ({replay.failed}); "
               f"the {replay.dt:g} s trajectory may not be what the marionette does", file=sys.stderr)
@@ -317,6 +319,12 @@ def _say_replay(args, replay, tolerance=0.02):
         return
     line = (f"replayed on a {replay.replay_dt:g} s step, the configurations differ by up to "
             f"{replay.worst:.3g} ({worst})")
+    slack = {k: v for k, v in getattr(replay, "min_tension", {}).items() if floor is not None and v < floor - 1e-6}
+    if slack:
+        name, low = min(slack.items(), key=lambda kv: kv[1])
+        print(f"warning: on the {replay.replay_dt:g} s replay the string '{name}' pulls down to {low:.3g} N, below "
+              f"the {floor:g} N floor the optimizer keeps at its {replay.dt:g} s steps (there the tension is the "
+              "step's average; result.json: discretization.min_tension_N)", file=sys.stderr)
     growth = getattr(replay, "start_growth", float("nan"))
     if replay.worst > tolerance and growth >= SENSITIVE_GROWTH:
         print(f"warning: {line}, more than {tolerance:g}: the motion is sensitive, a change of 1e-6 in its start "
