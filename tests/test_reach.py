@@ -167,3 +167,17 @@ def test_held_start_within_the_stand_comes_first():
     assert cost.value(held.X, held.U) > cost.value(free.X, free.U)
     T = string_tensions(model, held.X[:, :model.nq], held.lam, 0.01)["string"][1:]
     assert T.min() >= 0.2 - 1e-6
+
+
+def test_no_held_start_far_along_the_motion_when_the_first_pose_has_none():
+    """The bundled wave with a 2 N floor: no string pulling 4 N holds the desired first
+    pose (nor the rest at the end), though mid-wave poses are held; the start stays at
+    the desired first pose instead of jumping to one of those (measured: 217 against
+    3,811 after 100 iterations, docs/constraints.md §4)."""
+    model = load_model(models_dir() / "marionette_arm.toml")
+    desired = desired_trajectory(read_animation(models_dir() / "waving_arm.anim.toml"),
+                                 load_mapping(models_dir() / "waving_arm.map.toml"), model, 0.01)
+    assert not hold_pose(model, desired.q[0], weights=desired.weights, margin=4.0).held
+    assert hold_pose(model, desired.q[600], weights=desired.weights, margin=4.0).held
+    _, _, eta0, _ = pipeline.tracking_problem(model, desired, 0.01, min_tension=2.0)
+    np.testing.assert_allclose(eta0.X[0, :model.nq], pipeline.consistent_pose(model, desired.q[0]), atol=1e-12)

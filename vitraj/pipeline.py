@@ -307,7 +307,12 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
     desired pose at one of ``HELD_CANDIDATES`` evenly spaced steps (the first
     included), the one whose initial trajectory (held at rest) has the lowest tracking
     cost: a pose no string holds has several held neighbours, in different basins of
-    the optimization (docs/constraints.md §4, "Held starts"); among them, those within
+    the optimization (docs/constraints.md §4, "Held starts"). Only when the desired
+    first pose itself has a held neighbour: otherwise the start stays at the desired
+    first pose (a static hold of a pose far along the motion tracks the whole motion
+    better at rest but puts the fixed initial state far from the desired one: the
+    bundled wave at ``min_tension`` 2 N ended at cost 3,811 from such a start, 217 from
+    its own). Among the candidates, those within
     ``stand``'s limits (a :class:`vitraj.playback.stand.Stand`, or None) and the
     model's joint limits come first (the initial state is fixed: a start outside them
     cannot become feasible).
@@ -350,6 +355,10 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
             best = None
             for k in np.unique(np.linspace(0, len(qd) - 1, HELD_CANDIDATES).round().astype(int)):
                 held = hold_pose(model, qd[k], weights=desired.weights, margin=2 * min_tension)
+                if k == 0 and not held.held:
+                    # no held pose near the desired start: keep that start (the barrier's
+                    # feasibility phase moves it) rather than one far along the motion
+                    break
                 if not held.held:
                     continue
                 try:
