@@ -327,28 +327,6 @@ class Barrier:
             self._gauss_newton(cX, cU, w * d2 / c.scale ** 2, Q, S, R)
         return Q, S, R
 
-    def curvature_excluding(self, eta, lin, exclude):
-        """The ``curvature`` of :meth:`terms` (the weights of the rows' own second
-        derivatives) without the entries marked in ``exclude``."""
-        first = self.terms(eta, lin)
-        curv = {"Zf": None, "Zlam": None, "HXX": None, "HXU": None, "HUU": None}
-        for c, g1, ex in zip(self.constraints, first["_g1"], exclude):
-            for name, block in c.curvature(eta, lin, np.where(ex, 0.0, g1)).items():
-                curv[name] = block if curv[name] is None else curv[name] + block
-        return curv
-
-    def blocks_excluding(self, eta, lin, exclude, exact=False):
-        """The barrier's Hessian blocks ``(Q, S, R)`` of :meth:`terms` (``exact``: eq. 3.2)
-        without the entries marked in ``exclude`` (per constraint object, (N, m) bool):
-        rows imposed as equalities of the descent problem instead (docs/constraints.md §4)."""
-        first = self.terms(eta, lin, exact=exact)
-        g2s = first["_g2_exact"] if exact and first["_pd"] else first["_g2"]
-        nx, N, nU = eta.X.shape[1], len(eta.U), eta.U.shape[1]
-        Q, S, R = np.zeros((N, nx, nx)), np.zeros((N, nx, nU)), np.zeros((N, nU, nU))
-        for g2, ex, (cX, cU) in zip(g2s, exclude, first["_jacobians"]):
-            self._gauss_newton(cX, cU, np.where(ex, 0.0, g2), Q, S, R)
-        return Q, S, R
-
     def defects(self, eta, lin, trial, zeta, gamma) -> list:
         """Per constraint object (N, m), in the row's units: how far each entry of
         ``trial = P(eta + gamma zeta)`` (or of a correction of it) fell below its
@@ -388,7 +366,7 @@ class Barrier:
             total += float(np.sum(_relaxed_log(y)[0]))
         return self.epsilon * self.dt * total
 
-    def linearized_terms(self, eta, lin, ys, zeta=None, blocks=True, gradient=False, exclude=None):
+    def linearized_terms(self, eta, lin, ys, zeta=None, blocks=True, gradient=False):
         """Gradient and Gauss-Newton blocks, in the tangent space at ``eta``, of the
         quadratic model about ``zeta`` of the linearized barrier
         :meth:`linearized_value` (docs/constraints.md, eq. 4.4), written for the *total*
@@ -404,8 +382,8 @@ class Barrier:
         a0, b0 = (np.zeros((N, nx)), np.zeros((N, nU))) if gradient else (None, None)
         Q, S, R = np.zeros((N, nx, nx)), np.zeros((N, nx, nU)), np.zeros((N, nU, nU))
         w = self.epsilon * self.dt
-        for i, (c, y, (cX, cU)) in enumerate(zip(self.constraints, ys, first["_jacobians"])):
-            active = np.isfinite(y) if exclude is None else np.isfinite(y) & ~exclude[i]
+        for c, y, (cX, cU) in zip(self.constraints, ys, first["_jacobians"]):
+            active = np.isfinite(y)
             _, d1, d2 = _relaxed_log(np.where(active, y, 1.0))
             g1 = np.where(active, w * d1 / c.scale, 0.0)
             g2 = np.where(active, w * d2 / c.scale ** 2, 0.0)
@@ -424,7 +402,7 @@ class Barrier:
         out = (a, b, Q, S, R) if blocks else (a, b)
         return out + (a0, b0) if gradient else out
 
-    def correction_gradient(self, eta, lin, trial, zeta, gamma, exact=False, exclude=None):
+    def correction_gradient(self, eta, lin, trial, zeta, gamma, exact=False):
         """The linear term of a second-order correction (docs/constraints.md, eq. 4.2):
         ``sum_i sigma_i e_i grad c_i`` per step, with ``e`` the :meth:`defects` of
         ``trial`` and ``sigma = d2 B / d c2`` the barrier's curvature in the descent
@@ -435,9 +413,9 @@ class Barrier:
         g2s = first["_g2_exact"] if exact and first["_pd"] else first["_g2"]
         a, b = np.zeros((len(eta.U), eta.X.shape[1])), np.zeros(eta.U.shape)
         worst = 0.0
-        for i, (c, e, g2, (cX, cU)) in enumerate(zip(self.constraints, self.defects(eta, lin, trial, zeta, gamma),
-                                                     g2s, first["_jacobians"])):
-            we = g2 * e if exclude is None else np.where(exclude[i], 0.0, g2 * e)
+        for c, e, g2, (cX, cU) in zip(self.constraints, self.defects(eta, lin, trial, zeta, gamma), g2s,
+                                      first["_jacobians"]):
+            we = g2 * e
             if not we.any():
                 continue
             worst = min(worst, float((e[we != 0] / np.broadcast_to(c.scale, e.shape)[we != 0]).min()))

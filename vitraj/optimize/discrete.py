@@ -31,7 +31,6 @@ from ..dynamics.discrete import DiscreteSystem, DiscreteTrajectory
 from ..dynamics.vi import ConvergenceError, project_configuration
 from .barrier import Barrier, solve_with_barrier
 from .cost import TrackingCost, _weights
-from .equality_lq import solve_equality_lq
 from .pronto import ProjectionFailure, optimize
 
 
@@ -124,78 +123,16 @@ class DiscreteProblem:
             a, b = a + t["a"], b + t["b"]
         return a, b, rN
 
-    def _hessians(self, eta, lin, exact=False, exclude=None):
+    def _hessians(self, eta, lin, exact=False):
         """The cost's Hessian blocks plus the barrier's: its regularized primal-dual
-        blocks, or with ``exact`` those of its own curvature (docs/constraints.md §3);
-        without the entries marked in ``exclude`` (rows imposed as equalities)."""
+        blocks, or with ``exact`` those of its own curvature (docs/constraints.md §3)."""
         Q, S, R, P = self.cost_fn.hessians(eta.X, eta.U)
         if self.barrier is not None:
             t = self.barrier.terms(eta, lin, exact=exact)
-            if exclude is not None:
-                bQ, bS, bR = self.barrier.blocks_excluding(eta, lin, exclude, exact=exact)
-            else:
-                bQ, bS, bR = t["exact"] if exact else (t["Q"], t["S"], t["R"])
+            bQ, bS, bR = t["exact"] if exact else (t["Q"], t["S"], t["R"])
             Q, R = Q + bQ, R + bR
             S = bS if S is None else S + bS
         return Q, S, R, P
-
-    #: scaled row value below which a constraint entry is imposed on the descent problem
-    #: as an equality (its linearization kept where it is) instead of through the
-    #: barrier's curvature (docs/constraints.md §4); 0: never
-    active_threshold = 0.0
-
-    @property
-    def correct_every_trial(self):
-        """Whether the line search corrects every rejected trial (not only the full
-        step): when rows are imposed as equalities, whose correction is exact."""
-        return self.every_trial_active_correction and bool(getattr(self, "_active", (None, None))[0])
-
-    every_trial_active_correction = True
-
-    #: the active rows' linearization is lifted to this fraction of the threshold (0: kept)
-    active_target = 0.0
-
-    #: drop the active rows' weight in Newton's curvature (their multiplier is not known)
-    drop_active_curvature = True
-
-    def _active_rows(self, eta, lin):
-        """The entries below :attr:`active_threshold` with the exact barrier: ``(rows,
-        exclude)``, ``rows`` ``{k: (Cx, Cu)}`` (row units) for
-        :func:`~vitraj.optimize.equality_lq.solve_equality_lq` and ``exclude`` the
-        per-object masks (N, m); ``(None, None)`` when there are none."""
-        bar = self.barrier
-        if bar is None or bar.delta > 0 or not self.active_threshold > 0:
-            return None, None
-        first = bar.terms(eta, lin)
-        exclude = [np.isfinite(x) & (x < self.active_threshold) for x in first["_scaled"]]
-        if not any(ex.any() for ex in exclude):
-            return None, None
-        rows, lift = {}, {}
-        for c, x, ex, (cX, cU) in zip(bar.constraints, first["_scaled"], exclude, first["_jacobians"]):
-            scale = np.broadcast_to(c.scale, x.shape)
-            for k in np.flatnonzero(ex.any(axis=1)):
-                sel = ex[k]
-                cx, cu = cX[k][sel], cU[k][sel]
-                up = (self.active_target * self.active_threshold - x[k][sel]).clip(0.0) * scale[k][sel]
-                if k in rows:
-                    cx, cu = np.vstack([rows[k][0], cx]), np.vstack([rows[k][1], cu])
-                    up = np.concatenate([lift[k], up])
-                rows[int(k)], lift[int(k)] = (cx, cu), up
-        self._lift = lift
-        return rows, exclude
-
-    def _lift_or_none(self):
-        return self._lift if self.active_target > 0 and self._active[0] else None
-
-    def _solve(self, rows, targets, *args, **kwargs):
-        """The LQ solve of a descent model, with the active rows ``rows`` as equalities
-        ``Cx dX_k + Cu dU_k = targets[k]`` (0 when ``targets`` is None)."""
-        if not rows:
-            return self._riccati_psd(*args, **kwargs) if kwargs.get("curvature") is None \
-                else riccati(*args, **kwargs)
-        eq = {k: (cx, cu, np.zeros(len(cx)) if targets is None else targets[k]) for k, (cx, cu) in rows.items()}
-        solver = self._riccati_psd if kwargs.get("curvature") is None else riccati
-        return solve_equality_lq(*args, rows=eq, solver=solver, **kwargs)
 
     def linearize(self, eta):
         return self.system.linearize_full(eta)
@@ -217,19 +154,13 @@ class DiscreteProblem:
             Q, R, P = np.eye(nx), np.eye(nU), np.eye(nx)
             S = None
         elif method == "quasi-newton":
-            rows, exclude = self._active_rows(eta, lin)
-            self._active = (rows, exclude)
-            Q, S, R, P = self._hessians(eta, lin, exclude=exclude)
+            Q, S, R, P = self._hessians(eta, lin)
         elif method == "newton":
             z = self.adjoint(eta, lin, K)
             Zf, Zlam, extra = z[1:], None, {}
-            rows, exclude = self._active_rows(eta, lin)
             if self.barrier is not None:
                 # the constraints' own curvature rides on the same contraction
-                if exclude is not None and self.drop_active_curvature:
-                    curv = self.barrier.curvature_excluding(eta, lin, exclude)
-                else:
-                    curv = self.barrier.terms(eta, lin, curvature=True)["curvature"]
+                curv = self.barrier.terms(eta, lin, curvature=True)["curvature"]
                 Zf = Zf if curv["Zf"] is None else Zf + curv["Zf"]
                 Zlam = curv["Zlam"]
                 extra = {k: curv[k] for k in ("HXX", "HXU", "HUU") if curv[k] is not None}
@@ -244,22 +175,21 @@ class DiscreteProblem:
             # exact model is not positive definite (docs/constraints.md §3).
             cont = self.continuation
             exact = self.barrier is not None and cont is not None and cont.final and self.barrier.delta == 0.0
-            self._active = (rows, exclude)
-            cQ, cS, cR, cP = self._hessians(eta, lin, exact=exact, exclude=exclude)
+            cQ, cS, cR, cP = self._hessians(eta, lin, exact=exact)
             # Exact Newton (theta = 1) when its model is positive definite on the tangent
             # space; otherwise the dynamics' curvature is scaled by theta = 1/2, 1/4, ...
             # (between Newton and quasi-Newton), the largest that is; recorded.
             theta, first_error, regularized = 1.0, None, False
             while True:
                 try:  # the curvature scaled inside the recursion, never summed as arrays
-                    sol = self._solve(rows, self._lift_or_none(), A, B, cQ, cR, cP, S=cS, a=a, b=b, r_N=rN,
-                                      curvature=(fXX, fXU, fUU), theta=theta)
+                    sol = riccati(A, B, cQ, cR, cP, S=cS, a=a, b=b, r_N=rN, curvature=(fXX, fXU, fUU),
+                                  theta=theta)
                     break
                 except NotPositiveDefiniteError as exc:
                     first_error = first_error or exc
                     if exact and not regularized:
                         regularized = True
-                        cQ, cS, cR, cP = self._hessians(eta, lin, exclude=exclude)
+                        cQ, cS, cR, cP = self._hessians(eta, lin)
                         continue
                     theta *= 0.5
                     if theta < self.newton_min_theta:
@@ -275,9 +205,7 @@ class DiscreteProblem:
             return (dX, dU), dgz
         else:
             raise ValueError(f"unknown descent method {method!r}")
-        if method == "steepest":
-            self._active = (None, None)
-        sol = self._solve(self._active[0], self._lift_or_none(), A, B, Q, R, P, S=S, a=a, b=b, r_N=rN)
+        sol = self._riccati_psd(A, B, Q, R, P, S=S, a=a, b=b, r_N=rN)
         self._model = (A, B, Q, S, R, P, None, 1.0, False)
         dX, dU = sol["dX"], sol["dU"]
         if method == "quasi-newton":
@@ -386,7 +314,6 @@ class DiscreteProblem:
             return zeta
         a_t, b_t, rN = self.cost_fn.gradients(eta.X, eta.U)
         model, (Q, S, R, P) = self.tracking_model(eta, curvature, theta)
-        rows, exclude = getattr(self, "_active", (None, None))
 
         d = (np.zeros_like(zeta[0]), np.zeros_like(zeta[1]))
         y, phi = x, bar.linearized_value(x)
@@ -413,10 +340,10 @@ class DiscreteProblem:
             else:
                 break
             d, y, phi, hv, moved = trial, y_trial, phi_trial, hv_trial, True
-            ga, gb, bQ, bS, bR, *g_bar = bar.linearized_terms(eta, lin, y, d, gradient=True, exclude=exclude)
+            ga, gb, bQ, bS, bR, *g_bar = bar.linearized_terms(eta, lin, y, d, gradient=True)
             try:
-                sol = self._solve(rows, self._lift_or_none(), lin.A, lin.B, Q + bQ, R + bR, P, S=bS if S is None else S + bS,
-                                  a=a_t + ga, b=b_t + gb, r_N=rN, curvature=curvature, theta=theta)
+                sol = self._riccati_psd(lin.A, lin.B, Q + bQ, R + bR, P, S=bS if S is None else S + bS, a=a_t + ga,
+                                        b=b_t + gb, r_N=rN, curvature=curvature, theta=theta)
             except NotPositiveDefiniteError:
                 break
             full = (sol["dX"], sol["dU"])
@@ -442,31 +369,16 @@ class DiscreteProblem:
                 or getattr(self, "_model", None) is None:
             return None
         A, B, Q, S, R, P, curvature, theta, exact = self._model
-        rows, exclude = getattr(self, "_active", (None, None))
-        terms = self.barrier.correction_gradient(eta, lin, trial, zeta, gamma, exact=exact, exclude=exclude)
-        if gamma < 1 and rows and self.correct_every_trial and terms is not None:  # below the full step only the active rows are corrected
-            terms = (np.zeros_like(terms[0]), np.zeros_like(terms[1]), 0.0)
-        targets = None
-        if rows:  # the active rows brought back to their prediction exactly: grad c . delta = -e
-            defects = self.barrier.defects(eta, lin, trial, zeta, gamma)
-            targets = {k: np.concatenate([-e[k][ex[k]] for e, ex in zip(defects, exclude) if ex[k].any()])
-                       for k in rows}
-            scaled_def = [np.where(ex, e / np.broadcast_to(c.scale, e.shape), 0.0)
-                          for e, ex, c in zip(defects, exclude, self.barrier.constraints)]
-            worst_active = min(float(v.min(initial=0.0)) for v in scaled_def)
-            if worst_active < 0:
-                base = terms if terms is not None else (np.zeros((len(eta.U), eta.X.shape[1])),
-                                                         np.zeros(eta.U.shape), 0.0)
-                terms = (base[0], base[1], min(base[2], worst_active))
-        if terms is None or terms[2] == 0.0:
+        terms = self.barrier.correction_gradient(eta, lin, trial, zeta, gamma, exact=exact)
+        if terms is None:
             return None
         a, b, worst = terms
         if xi is not None and worst < 0.99 * self._correction_defect:  # both negative: not shrinking
             return None
         self._correction_defect = worst
         try:
-            sol = self._solve(rows, targets, A, B, Q, R, P, S=S, a=a, b=b, r_N=np.zeros(A.shape[1]),
-                              curvature=curvature, theta=theta)
+            sol = self._riccati_psd(A, B, Q, R, P, S=S, a=a, b=b, r_N=np.zeros(A.shape[1]), curvature=curvature,
+                                    theta=theta)
         except NotPositiveDefiniteError:
             return None
         if xi is None:

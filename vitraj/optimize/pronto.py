@@ -225,8 +225,7 @@ def optimize(problem, eta0, schedule="quasi-newton", max_iter=50, atol=1e-9, rto
                     break
                 # a rejected full step: second-order corrections before backtracking [WB06]
                 xi = None
-                every = getattr(problem, "correct_every_trial", False)
-                for p in range(MAX_CORRECTIONS if correct is not None and (j == 0 or every) else 0):
+                for p in range(MAX_CORRECTIONS if correct is not None and j == 0 else 0):
                     xi = correct(eta, lin, zeta, gamma, trial, xi)
                     if xi is None:
                         break
