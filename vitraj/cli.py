@@ -319,13 +319,13 @@ def _say_replay(args, replay, tolerance=0.02, floor=None):
         return
     line = (f"replayed on a {replay.replay_dt:g} s step, the configurations differ by up to "
             f"{replay.worst:.3g} ({worst})")
-    slack = {k: v for k, v in getattr(replay, "min_tension", {}).items() if floor is not None and v < floor - 1e-6}
+    slack = {k: v for k, v in replay.min_tension.items() if floor is not None and v < floor - 1e-6}
     if slack:
         name, low = min(slack.items(), key=lambda kv: kv[1])
         print(f"warning: on the {replay.replay_dt:g} s replay the string '{name}' pulls down to {low:.3g} N, below "
               f"the {floor:g} N floor the optimizer keeps at its {replay.dt:g} s steps (there the tension is the "
               "step's average; result.json: discretization.min_tension_N)", file=sys.stderr)
-    growth = getattr(replay, "start_growth", float("nan"))
+    growth = replay.start_growth
     if replay.worst > tolerance and growth >= SENSITIVE_GROWTH:
         print(f"warning: {line}, more than {tolerance:g}: the motion is sensitive, a change of 1e-6 in its start "
               f"grows {growth:.2g}-fold over the run, so a smaller --dt reduces this only as dt^2 and the "

@@ -309,10 +309,8 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
     cost: a pose no string holds has several held neighbours, in different basins of
     the optimization (docs/constraints.md §4, "Held starts"). Only when the desired
     first pose itself has a held neighbour: otherwise the start stays at the desired
-    first pose (a static hold of a pose far along the motion tracks the whole motion
-    better at rest but puts the fixed initial state far from the desired one: the
-    bundled wave at ``min_tension`` 2 N ended at cost 3,811 from such a start, 217 from
-    its own). Among the candidates, those within
+    first pose (a static hold far along the motion fixes the initial state far from
+    the desired one; measured there). Among the candidates, those within
     ``stand``'s limits (a :class:`vitraj.playback.stand.Stand`, or None) and the
     model's joint limits come first (the initial state is fixed: a start outside them
     cannot become feasible).
@@ -351,7 +349,8 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
             from .optimize.barrier import Barrier
 
             limits = tracking_constraints(system, stand, None, True)
-            within = (lambda eta: Barrier(limits, dt).min_scaled(eta) > 0) if limits else (lambda eta: True)
+            rows = Barrier(limits, dt) if limits else None
+            within = (lambda eta: rows.min_scaled(eta) > 0) if rows else (lambda eta: True)
             best = None
             for k in np.unique(np.linspace(0, len(qd) - 1, HELD_CANDIDATES).round().astype(int)):
                 held = hold_pose(model, qd[k], weights=desired.weights, margin=2 * min_tension)

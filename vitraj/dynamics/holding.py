@@ -605,7 +605,7 @@ def hold_pose(model, q_desired, *, weights=None, margin: float = 0.1, fix_pose: 
             # still a saddle: leave it down its unstable mode, both ways, and keep the
             # stable balance nearest the desired pose (docs/motion-capture.md, "String-held start")
             found = []
-            ev, modes = _tangent_stiffness(model, *saddle, vectors=True)
+            _, modes = _tangent_stiffness(model, *saddle, vectors=True)
             for sign in (1.0, -1.0):
                 q_try = saddle[0].copy()
                 q_try[D] += sign * UNSTABLE_STEP * modes[:, 0] / np.abs(modes[:, 0]).max()
