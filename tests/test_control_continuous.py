@@ -39,9 +39,10 @@ def test_tv_clqr_stays_at_care_solution():
     Ps = sol.P(ts)
     Ks = sol.K(ts)
     assert Ps.shape == (21, 2, 2) and Ks.shape == (21, 1, 2)
-    # default steps are huge here (P is constant); the dense interpolant is then
-    # accurate to ~5e-7 only, the step end points to the tolerance
-    np.testing.assert_allclose(Ps, np.broadcast_to(P_inf, Ps.shape), atol=1e-6)
+    # default steps are huge here (P is constant); the dense interpolant is then accurate
+    # to a few 1e-6 only, depending on the steps the platform's rounding selects (5e-7 on
+    # one machine, 4.1e-6 on another), the step end points to the tolerance
+    np.testing.assert_allclose(Ps, np.broadcast_to(P_inf, Ps.shape), atol=1e-5)
     np.testing.assert_allclose(Ks, np.broadcast_to(K_inf, Ks.shape), rtol=1e-5)  # K = P/0.04
     np.testing.assert_allclose(sol.ode.y.T, np.broadcast_to(P_inf.ravel(), sol.ode.y.T.shape),
                                atol=1e-9)

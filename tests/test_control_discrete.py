@@ -296,17 +296,28 @@ def _lq_value(A, B, Q, R, a, b, P_N, r_N, dX, dU):
         + 0.5 * dX[-1] @ P_N @ dX[-1] + r_N @ dX[-1]
 
 
+def test_rounding_breaks_the_fast_form_on_barrier_like_problems():
+    """Barrier-sized weights: the difference form ``Q + A'PA - K'GK`` cancels 1e12-sized
+    terms and reports an indefinite Gamma on some of these problems. Which ones depends
+    on the platform's rounding (seeds 5, 8, 14 on one machine; 0, 7, 8, 14, 15 of 30 on
+    an AMD EPYC), so this asserts that some fail; the test below solves them all with
+    the Joseph form."""
+    failing = []
+    for seed in range(30):
+        try:
+            solve_lq(*_barrier_like_problem(seed))
+        except NotPositiveDefiniteError:
+            failing.append(seed)
+    assert len(failing) >= 2, failing
+
+
 @pytest.mark.parametrize("seed", [5, 8, 14])
 def test_stabilized_riccati_where_rounding_breaks_the_fast_form(seed):
-    """Barrier-sized weights: the difference form ``Q + A'PA - K'GK`` cancels 1e12-sized
-    terms and reports an indefinite Gamma on these seeds (the numpy form fails on
-    all three, asserted; the C one on some); the Joseph form solves them with every
-    P_k positive semidefinite to rounding, a trajectory of the linear dynamics, and at
-    least 95 % of the optimal decrease of the 50-digit recursion (the problem's
-    condition, about 1e15, bounds how close a float64 solution can get)."""
+    """The Joseph form solves the barrier-like problems (above) with every P_k positive
+    semidefinite to rounding, a trajectory of the linear dynamics, and at least 95 % of
+    the optimal decrease of the 50-digit recursion (the problem's condition, about 1e15,
+    bounds how close a float64 solution can get)."""
     A, B, Q, R, a, b, P_N, r_N = _barrier_like_problem(seed)
-    with pytest.raises(NotPositiveDefiniteError):
-        solve_lq(A, B, Q, R, a, b, P_N, r_N)
     sol = solve_lq(A, B, Q, R, a, b, P_N, r_N, stabilized=True)
     for P in sol.P:
         ev = np.linalg.eigvalsh(P)

@@ -61,9 +61,11 @@ def smooth_free_path(f, dt, position_weight, velocity_weight, acceleration_weigh
     D1 = sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n)) / dt
     D2 = sp.diags([np.ones(n - 2), -2 * np.ones(n - 2), np.ones(n - 2)], [0, 1, 2], shape=(n - 2, n)) / dt ** 2
     H = (wq * sp.eye(n) + wv * (D1.T @ D1) + wa * (D2.T @ D2)).tocsc()
-    g = wq * f + wv * (D1.T @ (D1 @ f))
+    # solved for the change o - f (zero at the held start): H (o - f) = -w_a D2'D2 f, whose
+    # right-hand side is the path's own acceleration term, so a path without acceleration
+    # comes back to rounding of f, not to rounding of the system's condition (~w_a/dt^4)
+    rhs = -wa * (D2.T @ (D2 @ f))
     free = np.arange(1, n)                # o_0 = f_0 held: the start
-    rhs = g[free] - H[free][:, [0]].toarray().ravel() * f[0]
     out = f.copy()
-    out[free] = spla.spsolve(H[free][:, free].tocsc(), rhs)
+    out[free] += spla.spsolve(H[free][:, free].tocsc(), rhs[free])
     return out
