@@ -73,11 +73,20 @@ def test_resampling_to_command_rate(tmp_path, stand):
     seq = prepare_sequence(r, stand, rate=250.0)
     assert seq.h == pytest.approx(0.004)
     assert len(seq.x) == 301
-    # the spline passes through the optimizer's samples (every 5th tick)
-    np.testing.assert_allclose(seq.x[::5], r.kinematic(stand.drives), atol=1e-12)
-    # in between it is close to the analytic motion (x1 = 0.1 sin^2(2 pi t / T))
+    # the quadratic B-spline of the samples: at the optimizer's sample times (every 5th
+    # tick) it is the sample plus an eighth of its second difference, at the ends the sample
+    q = r.kinematic(stand.drives)
+    nodes = seq.x[::5]
+    np.testing.assert_allclose(nodes[1:-1] - q[1:-1], np.diff(q, 2, axis=0) / 8, atol=1e-12)
+    np.testing.assert_allclose(nodes[[0, -1]], q[[0, -1]], atol=1e-12)
+    # at the ticks nearest the midpoints (a tenth of a step away) it is the midpoint
+    # configuration to first order in that distance
+    mid = 0.5 * (q[1:] + q[:-1])
+    np.testing.assert_allclose(0.5 * (seq.x[2::5] + seq.x[3::5]), mid, atol=2e-5)
+    # and it is close to the analytic motion (x1 = 0.1 sin^2(2 pi t / T)): the offset is of
+    # second order in dt (dt^2 |x''| / 8 <= 2.8e-4 here)
     t = seq.t
-    np.testing.assert_allclose(seq.x[:, 0], 0.1 * np.sin(2 * np.pi * t / 1.2) ** 2, atol=2e-4)
+    np.testing.assert_allclose(seq.x[:, 0], 0.1 * np.sin(2 * np.pi * t / 1.2) ** 2, atol=4e-4)
 
 
 def test_quintic_boundary_conditions():
@@ -163,7 +172,11 @@ def test_plan_joins_a_sequence_that_starts_and_ends_at_full_acceleration(tmp_pat
     r = _arm_result(tmp_path, 1 + 10.5 * t**2 - 100 / 3 * t**3)
     seq = prepare_sequence(r, stand)
     second = np.diff(seq.x[:, 0], 2) / seq.h**2
-    np.testing.assert_allclose(second, 21 - 200 * t[1:-1], atol=1e-6)  # the samples' own, within 20
+    # the resampled curve's second differences: the samples' own inside (their second
+    # differences are linear in k, and the curve's at a node averages (1, 6, 1) / 8 of them),
+    # an average with the straight end half steps at the ends; all within 19
+    np.testing.assert_allclose(second[1:-1], 21 - 200 * t[2:-2], atol=1e-6)
+    assert second[0] == pytest.approx(16.375, abs=1e-6) and second[-1] == pytest.approx(-16.375, abs=1e-6)
     present = np.array([0.5, 2.53])
     plan = build_plan(seq, stand, present)
     ps = plan.play_start
@@ -172,7 +185,7 @@ def test_plan_joins_a_sequence_that_starts_and_ends_at_full_acceleration(tmp_pat
     vel, acc = np.diff(x, axis=0) / plan.h, np.diff(x, 2, axis=0) / plan.h**2
     assert np.all(np.abs(vel) <= stand.velocity_max * (1 + 1e-9))
     assert np.all(np.abs(acc) <= stand.acceleration_max * (1 + 1e-9))
-    # the ramps meet the samples' boundary state (second differences 19 and -19), not the
-    # curve's (21 and -21), and the junctions are within the limit
-    assert seq.a[0] == pytest.approx(19.0, abs=1e-6) and seq.a_end[0] == pytest.approx(-19.0, abs=1e-6)
+    # the ramps meet the resampled samples' boundary state (their first and last second
+    # differences), not a cubic's end curvature (21 and -21), and the junctions are within the limit
+    assert seq.a[0] == pytest.approx(16.375, abs=1e-6) and seq.a_end[0] == pytest.approx(-16.375, abs=1e-6)
     assert abs(acc[ps, 0]) <= 20 and abs(acc[ps + len(seq.x) - 1, 0]) <= 20

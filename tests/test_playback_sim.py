@@ -228,8 +228,13 @@ def test_closed_loop_correction_of_step_k_reaches_setpoint_at_t_k_plus_1(tmp_pat
     z = np.load(oc.recording_npz)
     du = z["cl_du"]
     ps = oc.plan.play_start
+    q = r.q[:, :4]
     for k in range(30, 120):
         j = ps + k + 1  # the tick at t_{k+1}
-        np.testing.assert_allclose(z["cmd_x"][j], r.q[k + 1, :4] + du[k], atol=1e-6)
+        # the open-loop set-point there: the samples' quadratic B-spline at t_{k+1}, the
+        # sample plus an eighth of its second difference
+        base = q[k + 1] + (q[k + 2] - 2 * q[k + 1] + q[k]) / 8
+        np.testing.assert_allclose(oc.plan.x[j], base, atol=1e-12)
+        np.testing.assert_allclose(z["cmd_x"][j], base + du[k], atol=1e-6)
         # applied one step early it would be off by the per-step drift of du
-        assert np.max(np.abs(z["cmd_x"][j] - r.q[k + 1, :4] - du[k + 1])) > 3e-5
+        assert np.max(np.abs(z["cmd_x"][j] - base - du[k + 1])) > 3e-5

@@ -8,9 +8,10 @@ coarse sample times.
 
 The replay keeps what the inputs mean physically:
 
-* the kinematic configurations (string lengths and origins) follow the C2 cubic spline
-  through their samples ``q_k^K`` (what the stand plays: :mod:`vitraj.playback.preflight`
-  resamples the sequence the same way);
+* the kinematic configurations (string lengths and origins) follow the quadratic
+  B-spline of their samples ``q_k^K`` (:mod:`vitraj.dynamics.input_curve`: the curve
+  through the midpoint rule's own midpoint configurations and velocities, what the stand
+  plays: :mod:`vitraj.playback.preflight` resamples the sequence the same way);
 * force inputs are held over each coarse step (the VI applies ``u_k`` as a constant
   force over step ``k``);
 * the start is the same configuration ``q_0`` and discrete momentum ``p_0``: the
@@ -40,8 +41,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
+from .input_curve import midpoint_curve
 from .strings import string_tensions
 from .vi import ConvergenceError, MidpointVI, project_configuration
 
@@ -124,14 +125,13 @@ def replay_finer(system, traj, factor: int = 10) -> ReplayCheck:
     out = ReplayCheck(dt, dt / factor)
     q, p = traj.X[:, :system.nq], traj.X[:, system.nq:system.nq + system.nd]
     N = traj.N
-    t = np.arange(N + 1) * dt
     t_fine = np.arange(N * factor + 1) * fine.dt
     K = system.K
-    rho = CubicSpline(t, q[:, K], axis=0)(t_fine[1:]) if system.nk else np.zeros((N * factor, 0))
+    rho = midpoint_curve(q[:, K], dt, t_fine[1:]) if system.nk else np.zeros((N * factor, 0))
     u = np.repeat(traj.U[:, :system.nu], factor, axis=0)
     dq0 = np.zeros(m.nq)
     if system.nk:
-        dq0[K] = CubicSpline(t, q[:, K], axis=0)(0.0, 1)
+        dq0[K] = midpoint_curve(q[:, K], dt, [0.0], derivative=1)[0]
     try:
         fine_traj = fine.simulate(q[0], N * factor, rho=rho, u=u, dq0=dq0, p0=p[0])
     except ConvergenceError as exc:

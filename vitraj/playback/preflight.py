@@ -2,8 +2,11 @@
 
 1. :func:`prepare_sequence` maps the result's kinematic trajectory onto the
    stand's axes, checks it against the limits at the optimizer's ``dt``,
-   resamples it to the command rate (C2 cubic spline through the samples) and
-   checks the resampled sequence again.  Any violation refuses the sequence
+   resamples it to the command rate (the quadratic B-spline of the samples,
+   :mod:`vitraj.dynamics.input_curve`: the midpoint rule's own curve, within the
+   samples' limits at every instant) and checks the resampled sequence again (a
+   guard: finite differences of the curve are averages of its derivatives, so it
+   passes whenever the first check does).  Any violation refuses the sequence
    with a :class:`PreflightError` listing the first violations.  This runs
    before the serial port is opened.
 2. :func:`build_plan` adds a ramp-in from the stand's present position to the
@@ -14,14 +17,12 @@
    where the sequence's own boundary state needs more, or no shorter-margin
    ramp exists).  The whole plan is checked once more.
 
-The sequence's boundary state, which a ramp meets, is that of its samples
-(:func:`boundary_state`), not the spline's derivatives at its ends: a not-a-knot
-spline extrapolates its end curvature, and where a sequence starts or ends with a
-large acceleration (a string that starts to move at full acceleration at ``t0``)
-the spline's end acceleration can lie beyond the limit although every sample's
-finite difference is within it, and then no ramp meeting it passes the plan's
-check at the junction.  Each ramp is checked with the sequence's neighbouring
-samples, as the plan is.
+The sequence's boundary state, which a ramp meets, is that of its resampled samples
+(:func:`boundary_state`): their own finite differences, within the limits as every
+sample's is. (An interpolating not-a-knot spline, used before, extrapolates its end
+curvature: where a sequence started or ended at full acceleration its end acceleration
+lay beyond the limit and no ramp meeting it passed the plan's check.)  Each ramp is
+checked with the sequence's neighbouring samples, as the plan is.
 
 Limits are checked on the discrete sequence with finite differences at its own
 step ``h``: velocity ``(x[j+1]-x[j])/h``, acceleration
@@ -33,8 +34,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
+from ..dynamics.input_curve import midpoint_curve
 from .result import PlaybackResult
 from .stand import Stand
 
@@ -215,11 +216,10 @@ def prepare_sequence(result: PlaybackResult, stand: Stand,
     if v:
         raise _refuse(v, f"{src}: refused")
     h = 1.0 / rate
-    spline = CubicSpline(result.t, qk, axis=0, bc_type="not-a-knot")
     t0, tn = result.t[0], result.t[-1]
     m = int(round((tn - t0) * rate))
     t = np.minimum(t0 + np.arange(m + 1) * h, tn)
-    x = spline(t)
+    x = midpoint_curve(qk, result.dt, t, t0=t0)
     v = check_limits(x, h, stand, t0=t0, where=f"resampled to {rate:g} Hz")
     if v:
         raise _refuse(v, f"{src}: refused")
