@@ -14,9 +14,12 @@ marionette arm, dt 0.01, the pipeline's weights unless said, ``vitraj.pipeline.r
   min tension >= T_min - 1e-6 in <= 100 iterations and <= 2 s.
 * the same hard waves with the string acceleration weight raised (``--acc``, default
   3e-3 instead of 1e-3): smoother string motion.
+* the same hard waves within the bundled stand (as the main job plays them).
 
 Each row: converged, iterations, barrier stages, optimizer time, tracking cost, rms joint
-errors, the smallest string tension, preflight violations on the bundled stand, and the
+errors, the smallest string tension (steps 1..N-1), the smallest tension of the replay on a
+ten times finer step through the curve the stand plays (``vitraj.dynamics.replay``, not
+timed; docs/constraints.md §5), preflight violations on the bundled stand, and the
 worst constraint violation. Run: ``python experiments/bench_constraints.py``; ``--quick``
 runs only the default case.
 """
@@ -39,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 
 from vitraj.animation import load_mapping, read_animation  # noqa: E402
 from vitraj.animation.mapping import desired_trajectory  # noqa: E402
+from vitraj.dynamics.replay import replay_finer  # noqa: E402
 from vitraj.dynamics.strings import string_tensions  # noqa: E402
 from vitraj.model.files import load_model  # noqa: E402
 from vitraj.optimize.constraints import DEFAULT_MIN_TENSION  # noqa: E402
@@ -83,6 +87,7 @@ def run_case(name, anim, stand, min_tension, acc=1e-3, dt=0.01, max_iter=150):
     cols = [model.config_index(a.drives) for a in bundled.axes]
     barrier = run.problem.barrier
     worst = barrier.worst(res.trajectory) if barrier is not None else {}
+    replay = replay_finer(run.system, res.trajectory, factor=10)  # outside the timing
     return {
         "case": name, "animation": str(Path(anim).relative_to(ROOT)), "stand": stand is not None,
         "min_tension_N": min_tension, "acceleration_weight": acc, "converged": bool(res.converged),
@@ -93,6 +98,8 @@ def run_case(name, anim, stand, min_tension, acc=1e-3, dt=0.01, max_iter=150):
         "min_tension_found_N": float(T.min()), "preflight_violations": len(check_limits(X[:, cols], dt, bundled)),
         "worst_violation": max(worst.values(), default=0.0), "message": res.message,
         "fallback_iterations": sum(1 for h in res.history if h.fallbacks),
+        "replay_min_tension_N": replay.min_tension.get("string", float("nan")),
+        "replay_failed": replay.failed,
     }
 
 
@@ -110,15 +117,18 @@ def main(argv=None):
             cases.append((f"{w}", WAVES / f"{w}.anim.toml", None, DEFAULT_MIN_TENSION, 1e-3))
         for w in ("straight_arm", "overhead", "bent_back"):
             cases.append((f"{w}, acc {a.acc:g}", WAVES / f"{w}.anim.toml", None, DEFAULT_MIN_TENSION, a.acc))
+        for w in ("straight_arm", "overhead", "bent_back"):
+            cases.append((f"{w}, stand", WAVES / f"{w}.anim.toml", stand, DEFAULT_MIN_TENSION, 1e-3))
     rows = []
     print(f"{'case':26s} {'conv':>4s} {'iter':>4s} {'stg':>3s} {'time s':>7s} {'cost':>10s} "
-          f"{'rms rad':>13s} {'min T N':>8s} {'prefl':>5s} {'viol':>7s}")
+          f"{'rms rad':>13s} {'min T N':>8s} {'replay':>8s} {'prefl':>5s} {'viol':>7s}")
     for name, anim, st, tmin, acc in cases:
         r = run_case(name, anim, st, tmin, acc)
         rows.append(r)
         print(f"{name:26s} {'yes' if r['converged'] else 'no':>4s} {r['iterations']:4d} {r['stages']:3d} "
               f"{r['optimizer_time_s']:7.2f} {r['tracking_cost']:10.4g} "
               f"{r['rms_rad'][0]:6.3f}/{r['rms_rad'][1]:6.3f} {r['min_tension_found_N']:8.3f} "
+              f"{r['replay_min_tension_N']:8.3f} "
               f"{r['preflight_violations']:5d} {r['worst_violation']:7.3g}", flush=True)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -63,7 +63,9 @@ class ReplayCheck:
     worst : float
         The largest of ``max_error`` (nan when the replay failed).
     min_tension : dict
-        Per string: the smallest tension of the replay [N] (steps after the first).
+        Per string: the smallest tension of the replay [N] after its first coarse step
+        (the fine steps within ``[0, dt]``: the trajectory's step 0 tension is whatever
+        starts it at its velocity, not a physical tension, :mod:`vitraj.dynamics.strings`).
     failed : str
         Empty, or why the replay could not be completed.
     start_growth : float
@@ -147,5 +149,5 @@ def replay_finer(system, traj, factor: int = 10) -> ReplayCheck:
     dq0_coarse[K] = traj.X[0, system.nq + system.nd:]
     out.start_growth = _start_growth(system, q, p, traj.U[:, system.nu:], traj.U[:, :system.nu], dq0_coarse)
     for name, T in string_tensions(m, fine_traj.q, fine_traj.lam, fine.dt).items():
-        out.min_tension[name] = float(T[1:].min()) if len(T) > 1 else float("nan")
+        out.min_tension[name] = float(T[factor:].min()) if len(T) > factor else float("nan")
     return out
