@@ -115,6 +115,22 @@ def test_constraint_costs_tracking_and_holds():
     assert all(r["multiplier"] > 0 for r in report)
 
 
+def test_a_second_solve_of_the_same_problem_repeats_the_first():
+    """Solving twice with one DiscreteProblem gives the same iterates: nothing of the
+    first run's continuation carries over (its last stage's relaxed fraction-to-the-
+    boundary rule did, and the default run took 23 iterations instead of 31 on a repeat)."""
+    sysd, cost, eta0 = _arm_problem()
+    free = DiscreteProblem(sysd, cost).solve(eta0, schedule="newton", max_iter=60)
+    floor = TensionLimit(sysd, float(np.quantile(TensionLimit(sysd).tensions(free.trajectory)[1:, 0], 0.3)))
+    problem = DiscreteProblem(sysd, cost, constraints=[floor])
+    first = problem.solve(eta0, schedule="newton", max_iter=100)
+    assert len(first.stages) > 1 and problem.barrier.boundary_relax < 1  # the last stage relaxed the rule
+    again = problem.solve(eta0, schedule="newton", max_iter=100)
+    assert again.iterations == first.iterations
+    assert [h.cost for h in again.history] == [h.cost for h in first.history]
+    np.testing.assert_array_equal(again.trajectory.U, first.trajectory.U)
+
+
 def _dense_lq(A, B, Q, S, R, P, a, b):
     """The minimizer of the LQ problem of vitraj.control.discrete (``½ z'Qz + z'Sv + ½ v'Rv
     + a'z + b'v`` per step, ``½ z_N'P z_N``, ``z_{k+1} = A z_k + B v_k``, ``z_0 = 0``) by

@@ -502,6 +502,7 @@ class Continuation:
         feasible = b.min_scaled(eta) > 0
         b.epsilon = self.epsilon0 if feasible else self.feasibility_epsilon
         b.delta = 0.0 if feasible else self.delta0
+        b.boundary_relax = 1.0  # a stage after a shrink relaxes it (advance); not the first
         b.reset_duals()
         self.stages, self.infeasible_stages, self.gave_up = [], 0, False
 
