@@ -5,12 +5,12 @@ Prints a table and writes experiments/results/bench_constraints.json. Cases (the
 marionette arm, dt 0.01, the pipeline's weights unless said, ``vitraj.pipeline.run_tracking``):
 
 * ``default``: the bundled wave (``models/waving_arm.anim.toml``), every string pulling
-  (T >= 0.1 N) within the bundled stand: the main job. Target (issue 11): <= 20
+  (T >= 0.5 N, the default floor) within the bundled stand: the main job. Target (issue 11): <= 20
   iterations and <= 0.5 s of optimizer time on 2 cores.
 * ``default, free``: the same without constraints (the run before issue 11), for scale.
 * three hard waves of ``experiments/waves/`` (the straight-arm wave vitraj bundled
   before, one raising the upper arm above the horizontal, one resting in a pose no
-  string holds), strings pulling (T >= 0.1 N), no stand. Target: each converges with
+  string holds), strings pulling (the default floor), no stand. Target: each converges with
   min tension >= T_min - 1e-6 in <= 100 iterations and <= 2 s.
 * the same hard waves with the string acceleration weight raised (``--acc``, default
   3e-3 instead of 1e-3): smoother string motion.

@@ -10,7 +10,7 @@ Prints a table and writes ``experiments/results/bench_continuous.json``:
   ``experiments/discrete_vs_continuous.py`` and ``default`` (the problem of
   :func:`vitraj.pipeline.run_tracking_continuous` without constraints, ``vitraj optimize
   --method continuous --stand none --min-tension none``); and ``constrained``, the same
-  with the string pulling at >= 0.1 N and within the bundled stand (``vitraj optimize
+  with the string pulling at >= the default 0.5 N and within the bundled stand (``vitraj optimize
   --method continuous``, Newton from the first iteration, docs/continuous.md section 9):
   iterations, methods,
   ``|Dg.zeta|`` per iteration (the quadratic tail), wall time and where it goes, the

@@ -11,9 +11,9 @@ convention, with its kinematic-acceleration cross terms) and its initial traject
 * ``waving_arm_default`` (bench_opt.py's case): without constraints, the seed paper's
   schedule (steepest descent for 4 iterations, then Newton).
 * ``waving_arm_constrained``: the problem ``vitraj optimize`` solves by default, built as
-  :func:`vitraj.pipeline.run_tracking` builds it (``tracking_problem(..., min_tension=0.1)``,
-  ``tracking_constraints(system, bundled stand, 0.1)``, ``tracking_optimizer``): every
-  string's tension ``T_k >= 0.1 N`` on steps 1..N-1, the string inputs within the
+  :func:`vitraj.pipeline.run_tracking` builds it (``tracking_problem(..., min_tension=DEFAULT_MIN_TENSION)``,
+  ``tracking_constraints(system, bundled stand, DEFAULT_MIN_TENSION)``, ``tracking_optimizer``): every
+  string's tension ``T_k >= 0.5 N`` on steps 1..N-1, the string inputs within the
   bundled stand (``models/stand_marionette_arm.toml`` at 95 %: position, velocity and
   acceleration of each axis), the model's joint limits (the arm declares none). vitraj
   solves it with ``schedule="newton"``, ``max_iter=100``, its barrier continuation
@@ -93,11 +93,11 @@ except ImportError:  # pragma: no cover - an experiment-only dependency
 import bench_opt  # noqa: E402 - same directory
 
 from vitraj.dynamics.discrete import DiscreteTrajectory  # noqa: E402
-from vitraj.optimize.constraints import ConfigurationLimits, LinearLimits, TensionLimit  # noqa: E402
+from vitraj.optimize.constraints import DEFAULT_MIN_TENSION, ConfigurationLimits, LinearLimits, TensionLimit  # noqa: E402
 from vitraj.symbolic import derive  # noqa: E402
 
 #: the tension floor [N] of the constrained case (``vitraj optimize``'s default)
-MIN_TENSION = 0.1
+MIN_TENSION = DEFAULT_MIN_TENSION
 
 
 def _casadi_of(prog, block, inputs):

@@ -7,7 +7,7 @@ conventions): it rests at (0.2, 0.6) rad for 0.4 s, then passes 2-5 keys drawn u
 returns to rest at a duration of 3-6 s; Bezier interpolation with automatic handles.
 Seed ``s`` of ``numpy.random.default_rng(100 + s)`` makes case ``s``; the files are
 written to ``--keep DIR`` if asked. Every case runs as ``vitraj optimize`` does
-(``vitraj.pipeline.run_tracking``: dt 0.01 s, every string pulling at least 0.1 N, within
+(``vitraj.pipeline.run_tracking``: dt 0.01 s, every string pulling at least the default 0.5 N, within
 the bundled stand ``models/stand_marionette_arm.toml``, at most 100 iterations).
 
 Each row: converged, feasible (every constraint row holds), iterations, optimizer time,
@@ -87,7 +87,7 @@ def cubic_replay_min_tension(system, traj, factor=10) -> float:
     return float(min(T[factor:].min() for T in string_tensions(m, tr.q, tr.lam, fine.dt).values()))
 
 
-def run_case(seed, model, stand, keep=None):
+def run_case(seed, model, stand, keep=None, min_tension=DEFAULT_MIN_TENSION):
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(keep or tmp) / f"random_{seed}.anim.toml"
         path.write_text(animation_text(seed))
@@ -96,7 +96,7 @@ def run_case(seed, model, stand, keep=None):
     desired = desired_trajectory(anim, load_mapping(MODELS / "waving_arm.map.toml"), model, dt)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run = run_tracking(model, desired, dt, stand=stand, min_tension=DEFAULT_MIN_TENSION, max_iter=100)
+        run = run_tracking(model, desired, dt, stand=stand, min_tension=min_tension, max_iter=100)
     res = run.result
     X = res.trajectory.X
     T = min(v[1:].min() for v in string_tensions(model, X[:, :model.nq], res.trajectory.lam, dt).values())
@@ -114,6 +114,8 @@ def run_case(seed, model, stand, keep=None):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", type=int, default=12, help="number of gestures (seeds 0..N-1; default 12)")
+    ap.add_argument("--min-tension", type=float, default=DEFAULT_MIN_TENSION,
+                    help=f"tension floor [N] (default {DEFAULT_MIN_TENSION}, the main job's)")
     ap.add_argument("--keep", default=None, help="write the animation files to this directory")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results" / "bench_random_waves.json"))
     a = ap.parse_args(argv)
@@ -127,7 +129,7 @@ def main(argv=None):
           f"{'replay':>7s} {'cubic':>8s}")
     for seed in range(a.cases):
         t0 = time.perf_counter()
-        r = run_case(seed, model, stand, a.keep)
+        r = run_case(seed, model, stand, a.keep, a.min_tension)
         r["wall_s"] = time.perf_counter() - t0
         rows.append(r)
         print(f"{seed:4d} {r['duration_s']:4.1f} {'yes' if r['converged'] else 'no':>4s} {r['iterations']:4d} "
@@ -148,7 +150,7 @@ def main(argv=None):
           f"cubic {summary['cubic_replay_below_zero']} (worst {summary['worst_cubic_replay_min_tension_N']:.3f} N)")
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": "bench_random_waves", "python": platform.python_version(),
+    out.write_text(json.dumps({"benchmark": "bench_random_waves", "min_tension_N": a.min_tension, "python": platform.python_version(),
                                "machine": platform.machine(), "cpus": os.cpu_count(), "loadavg": os.getloadavg(),
                                "summary": summary, "cases": rows}, indent=1))
     print(f"wrote {out}")

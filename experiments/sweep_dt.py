@@ -2,7 +2,7 @@
 continuous time (``models/waving_arm_dt.sweep.toml``, run on Dask; issue 15 item 3).
 
 Two variants of the default problem (the 8 s wave): *constrained* (strings pull at
-least 0.1 N, within the stand: the default) and *free* (no constraints, no weight on
+least the default 0.5 N, within the stand: the default) and *free* (no constraints, no weight on
 the dynamic rates, so that the continuous method solves exactly the same problem).
 For each discrete result the table gives its tracking cost ``J(dt)`` (per-second
 weights: docs/units.md) and the cost of its inputs replayed on a ten times finer step

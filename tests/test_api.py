@@ -44,9 +44,9 @@ def test_readme_example_runs(tmp_path, monkeypatch, capsys):
     for key, value in result.arrays.items():
         np.testing.assert_array_equal(again.arrays[key], value, err_msg=key)
     assert again.meta["final_cost"] == result.cost and again.problem is None  # not made from a problem file
-    # the default problem file: the README's default run (29 iterations, cost 170.5)
-    assert default.converged and default.meta["iterations"] == 29
-    assert default.cost == pytest.approx(170.45, abs=0.01)
+    # the default problem file: the README's default run (31 iterations, cost 170.5)
+    assert default.converged and default.meta["iterations"] == 31
+    assert default.cost == pytest.approx(170.48, abs=0.01)
     assert default.meta["problem"]["name"] == "waving_arm"
 
 
@@ -83,7 +83,7 @@ def test_result_reruns_from_its_own_problem(tmp_path):
     meta = json.loads((first / "result.json").read_text())
     p = meta["problem"]
     assert p["weights"]["configurations"] == {"elbow": 5000.0}
-    assert p["constraints"] == {"min_tension": 0.1, "stand": "model", "joint_limits": True}
+    assert p["constraints"] == {"min_tension": 0.5, "stand": "model", "joint_limits": True}
     assert p["optimizer"]["schedule"] == [["newton"]] and p["barrier"]["epsilon"] == [100.0, 0.01]
     # the weights the run used, per name and per second
     w = meta["weights"]

@@ -77,8 +77,8 @@ def test_default_optimize_keeps_strings_pulling_within_the_stand(tmp_path, capsy
     meta = json.loads((out / "result.json").read_text())
     r = np.load(out / "result.npz")
     assert meta["converged"] and meta["constraints"]["feasible"]
-    assert meta["stand"].endswith("stand_marionette_arm.toml") and meta["constraints"]["min_tension_N"] == 0.1
-    assert r["tension"][1:, 0].min() >= 0.1 - 1e-6
+    assert meta["stand"].endswith("stand_marionette_arm.toml") and meta["constraints"]["min_tension_N"] == 0.5
+    assert r["tension"][1:, 0].min() >= 0.5 - 1e-6
     assert prepare_sequence(load_result(out), stand).x.shape == (251, 2)
     assert meta["constraints"]["stages"][-1]["epsilon"] == pytest.approx(0.01)
     # without the limits the raise sends the string origin beyond the carriage's end

@@ -105,7 +105,7 @@ def _default_desired(model, duration=None):
 
 def test_default_continuous_run_keeps_the_string_pulling_within_the_stand():
     """The problem of `vitraj optimize --method continuous` (the bundled wave, the string
-    pulling at >= 0.1 N, the bundled stand): converged, the string pulling at the knots
+    pulling at >= the default floor, the bundled stand): converged, the string pulling at the knots
     and between them (64 instants per knot interval), the axes within 95 % of the stand's
     limits there too, and the limits active where the unconstrained optimum breaks them."""
     from vitraj.model.files import load_model, models_dir
@@ -153,9 +153,9 @@ def test_cli_continuous_result_passes_the_stand_preflight(tmp_path):
                  "--no-figures"]) == 0
     meta = json.loads((out / "result.json").read_text())
     cons = meta["constraints"]
-    assert meta["method"] == "continuous" and cons["feasible"] and cons["min_tension_N"] == 0.1
+    assert meta["method"] == "continuous" and cons["feasible"] and cons["min_tension_N"] == 0.5
     assert cons["worst_violation_between_nodes"] == {}
     assert meta["stand"].endswith("stand_marionette_arm.toml") and cons["stages"][-1]["epsilon"] == pytest.approx(0.01)
     assert meta["final_cost"] < meta["initial_cost"] and meta["accuracy"]["of"] == "tracking cost"
-    assert np.load(out / "result.npz")["tension"][:, 0].min() >= 0.1 - 1e-6
+    assert np.load(out / "result.npz")["tension"][:, 0].min() >= 0.5 - 1e-6
     assert prepare_sequence(load_result(out), load_stand("models/stand_marionette_arm.toml")).x.shape == (251, 2)

@@ -38,11 +38,11 @@ def test_default_problem_resolves_every_default():
         if isinstance(defaults, dict):
             assert set(d[table]) == set(defaults), table
     assert d["model"] == str(MODELS / "marionette_arm.toml")           # relative to the file's folder
-    assert d["constraints"] == {"min_tension": 0.1, "stand": "model", "joint_limits": True}
+    assert d["constraints"] == {"min_tension": 0.5, "stand": "model", "joint_limits": True}
     assert d["optimizer"]["schedule"] == [["newton"]]                     # constrained: Newton throughout
     # the continuous method: the same constraints, its own schedule
     c = p.with_overrides({"method": "continuous"}).resolved()
-    assert c["constraints"] == {"min_tension": 0.1, "stand": "model", "joint_limits": True}
+    assert c["constraints"] == {"min_tension": 0.5, "stand": "model", "joint_limits": True}
     assert c["optimizer"]["schedule"] == [["quasi-newton", 2], ["newton"]]
     free = p.with_overrides({"constraints.min_tension": "none", "constraints.stand": "none",
                              "constraints.joint_limits": False})

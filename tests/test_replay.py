@@ -113,21 +113,27 @@ def test_cli_warning_names_the_motions_sensitivity(capsys):
 
 def test_cli_warns_when_the_finer_replay_goes_slack(capsys):
     """The optimizer holds the tension floor at its own steps (the step's average
-    tension); on the finer replay a string may pull less, and the CLI says so (the
-    bundled wave: -2.4 N for 9 ms near 2.25 s), naming the string and the floor."""
+    tension); on the finer replay a string may pull less. The CLI warns when it goes
+    slack (below 0: through the cubic spline the bundled wave's string fell to -2.4 N
+    near 2.25 s), naming the string and the floor, and says it (no warning) when the
+    string pulls everywhere but less than the floor within a step."""
     import types
 
     from vitraj.cli import _say_replay
     from vitraj.dynamics.replay import ReplayCheck
 
-    args = types.SimpleNamespace(quiet=True)
     check = ReplayCheck(0.01, 0.001, max_error={"elbow": 0.005}, worst=0.005, min_tension={"string": -2.37},
                         start_growth=1.1)
-    _say_replay(args, check, floor=0.1)
+    _say_replay(types.SimpleNamespace(quiet=True), check, floor=0.5)
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "the string 'string' pulls down to -2.37 N, below the 0.1 N floor" in err
-    check.min_tension = {"string": 0.3}
-    _say_replay(args, check, floor=0.1)
-    _say_replay(args, ReplayCheck(0.01, 0.001, max_error={"elbow": 0.005}, worst=0.005,
-                                  min_tension={"string": -2.37}), floor=None)   # no floor: strings may push
-    assert capsys.readouterr().err == ""
+    assert err.count("\n") == 1 and err.startswith("warning: on the 0.001 s replay the string 'string' goes slack")
+    assert "falls to -2.37 N" in err and "the 0.5 N floor holds for the tension averaged over each 0.01 s step" in err
+    check.min_tension = {"string": 0.326}
+    _say_replay(types.SimpleNamespace(quiet=False), check, floor=0.5)
+    out = capsys.readouterr()
+    assert out.err == "" and "every string pulls at every instant, 'string' with at least 0.326 N" in out.out
+    _say_replay(types.SimpleNamespace(quiet=True), check, floor=0.5)   # quiet: not a warning, not said
+    _say_replay(types.SimpleNamespace(quiet=True), ReplayCheck(0.01, 0.001, max_error={"elbow": 0.005},
+                                                               worst=0.005, min_tension={"string": -2.37}),
+                floor=None)   # no floor: strings may push
+    assert capsys.readouterr() == ("", "")

@@ -270,7 +270,7 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
     weights : Weights or dict, optional
         Cost weights per second (:class:`~vitraj.pipeline.Weights`; docs/units.md).
     constraints : dict, optional
-        ``min_tension`` [N] (None: strings may push; default 0.1 N),
+        ``min_tension`` [N] (None: strings may push; default 0.5 N),
         ``stand`` (``"model"``: the stand the model file names, the default; a stand
         file or :class:`~vitraj.playback.stand.Stand`; None), ``joint_limits`` (bool).
     schedule : "auto", a method, or a list of (method, count)

@@ -308,8 +308,9 @@ def _say_constraints(args, cons):
 def _say_replay(args, replay, tolerance=0.02, floor=None):
     """Report the replay on a finer step; warn (even with --quiet) when the trajectory is
     further than ``tolerance`` (rad or m) from it, when the replay failed, or when a
-    string pulls less than the run's tension ``floor`` [N] on the finer step (the
-    optimizer holds the floor at its own steps: the step-averaged tension)."""
+    string goes slack on the finer step (tension below 0; the optimizer holds the
+    ``floor`` [N] at its own steps, for the step-averaged tension); say (not warn) when
+    the strings pull everywhere but less than the floor within a step."""
     if replay.failed:
         print(f"warning: replaying the inputs on a {replay.replay_dt:g} s step failed ({replay.failed}); "
               f"the {replay.dt:g} s trajectory may not be what the marionette does", file=sys.stderr)
@@ -319,12 +320,16 @@ def _say_replay(args, replay, tolerance=0.02, floor=None):
         return
     line = (f"replayed on a {replay.replay_dt:g} s step, the configurations differ by up to "
             f"{replay.worst:.3g} ({worst})")
-    slack = {k: v for k, v in replay.min_tension.items() if floor is not None and v < floor - 1e-6}
-    if slack:
-        name, low = min(slack.items(), key=lambda kv: kv[1])
-        print(f"warning: on the {replay.replay_dt:g} s replay the string '{name}' pulls down to {low:.3g} N, below "
-              f"the {floor:g} N floor the optimizer keeps at its {replay.dt:g} s steps (there the tension is the "
-              "step's average; result.json: discretization.min_tension_N)", file=sys.stderr)
+    if floor is not None and replay.min_tension:
+        name, low = min(replay.min_tension.items(), key=lambda kv: kv[1])
+        where = (f"the {floor:g} N floor holds for the tension averaged over each {replay.dt:g} s step; "
+                 "result.json: discretization.min_tension_N")
+        if low < 0:
+            print(f"warning: on the {replay.replay_dt:g} s replay the string '{name}' goes slack: its tension "
+                  f"falls to {low:.3g} N within a step ({where})", file=sys.stderr)
+        elif low < floor - 1e-6:
+            _say(args, f"on the {replay.replay_dt:g} s replay every string pulls at every instant, '{name}' "
+                       f"with at least {low:.3g} N ({where})")
     growth = replay.start_growth
     if replay.worst > tolerance and growth >= SENSITIVE_GROWTH:
         print(f"warning: {line}, more than {tolerance:g}: the motion is sensitive, a change of 1e-6 in its start "

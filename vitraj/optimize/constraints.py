@@ -43,8 +43,12 @@ from ..dynamics.strings import string_rows
 __all__ = ["DEFAULT_MIN_TENSION", "TensionLimit", "LinearLimits", "ReachLimit", "ConfigurationLimits",
            "stand_limits", "configuration_limits", "chain_reach", "reach_limits"]
 
-#: default floor on every string's tension [N]: strings only pull
-DEFAULT_MIN_TENSION = 0.1
+#: default floor on every string's tension [N]: strings only pull. The floor bounds the
+#: tension averaged over each step; 0.5 N leaves room for its variation within a 10 ms step,
+#: so that the string also pulls at every instant of the played motion (measured on the
+#: finer replay of the bundled wave and twelve gestures keyed at random: 0.1 N lets 10 of
+#: 12 go slack by up to 0.48 N, 0.3 N 5 of 12, 0.5 N none; docs/constraints.md §5)
+DEFAULT_MIN_TENSION = 0.5
 
 
 class TensionLimit:
