@@ -47,6 +47,10 @@ def test_readme_example_runs(tmp_path, monkeypatch, capsys):
     # the default problem file: the README's default run (31 iterations, cost 170.5)
     assert default.converged and default.meta["iterations"] == 31
     assert default.cost == pytest.approx(170.48, abs=0.01)
+    # and its string pulls at every instant of the motion the stand plays: on the replay on
+    # a ten times finer step the tension stays above 0 (0.33 N; at the former 0.1 N floor,
+    # -0.077 N, and through the cubic spline the stand played before, -2.37 N)
+    assert 0.2 < min(default.replay.min_tension.values()) < 0.5
     assert default.meta["problem"]["name"] == "waving_arm"
 
 
