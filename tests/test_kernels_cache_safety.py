@@ -263,3 +263,16 @@ def test_superseded_versions_are_pruned_after_their_grace_period(tmp_path, monke
     _, third, _, _ = native.cached("area", "e", build, load, rebuild=True)
     assert not first.exists() and second.exists() and third.exists()
     assert native.cached("area", "e", build, load)[1] == third
+
+
+@needs_cc
+def test_a_runtime_built_with_other_flags_is_another_entry(tmp_path, monkeypatch):
+    """The cache key of a hand-written runtime covers its compiler flags: the same source
+    built with another -D flag is a new library, not the first one loaded again."""
+    monkeypatch.setenv("VITRAJ_CACHE", str(tmp_path / "cache"))
+    src = tmp_path / "answer.c"
+    src.write_text('#define _GNU_SOURCE\n#include "native_runtime.h"\nint answer(void) { return ANSWER; }\n')
+    one = native.runtime_library(src, "answer", "answer.so", cflags=("-DANSWER=1",))
+    two = native.runtime_library(src, "answer", "answer.so", cflags=("-DANSWER=2",))
+    assert one.answer() == 1 and two.answer() == 2
+    assert native.runtime_library(src, "answer", "answer.so", cflags=("-DANSWER=1",)).answer() == 1

@@ -120,8 +120,8 @@ RUNTIME_FLAGS = {"cflags": ("-O2", "-I."), "ldflags": ("-lpthread", "-ldl")}
 
 def runtime_library(source: Path, prefix: str, output: str, cflags=()):
     """A hand-written C runtime that includes :data:`RUNTIME_HEADER`: compiled once into
-    the private kernel cache as the entry ``<prefix>-<hash>`` (hash of the source and the
-    header), then loaded through :func:`cached` (owner, mode and hash checked on every
+    the private kernel cache as the entry ``<prefix>-<hash>`` (hash of the source, the
+    header and the compiler flags), then loaded through :func:`cached` (owner, mode and hash checked on every
     load). ``cflags``: extra flags for the source. Returns the ``ctypes.CDLL``, or None
     without a C compiler."""
     if find_compiler() is None:
@@ -130,6 +130,8 @@ def runtime_library(source: Path, prefix: str, output: str, cflags=()):
     h = hashlib.sha256()
     for name, data in sorted(sources.items()):
         h.update(name.encode() + b"\0" + data)
+    # the flags too: a build with other flags is another library
+    h.update(repr((tuple(cflags), RUNTIME_FLAGS["cflags"], RUNTIME_FLAGS["ldflags"])).encode())
     digest = h.hexdigest()
 
     def build(dest):
