@@ -97,6 +97,39 @@ def test_infeasible_start_is_accepted_and_ends_feasible():
     assert floor.tensions(res.trajectory)[1:, 0].min() >= floor.min_tension - 1e-6
 
 
+def test_a_start_that_violates_a_row_slightly_stays_near_its_optimum():
+    """The feasibility phase fixes the violated rows and leaves the others alone
+    (docs/constraints.md §4): the bundled wave's optimum within the stand, restarted with
+    the tension floor raised 0.05 N above its smallest tension, reaches the raised
+    problem's optimum in fewer iterations than the held start does (23 against 27).
+    Before, the phase weighted the whole barrier 1e6, which pushed every row within one
+    scale of its bound (all the stand's rows: their scale is the axis range) toward the
+    middle: 50 iterations, 38 of them in that phase, and not converged, at tracking cost
+    9,100 against 170.48."""
+    from vitraj.animation import load_mapping, read_animation
+    from vitraj.animation.mapping import desired_trajectory
+    from vitraj.model.files import load_model, models_dir
+    from vitraj.pipeline import tracking_constraints, tracking_optimizer, tracking_problem
+    from vitraj.playback.stand import load_stand
+
+    model = load_model(models_dir() / "marionette_arm.toml")
+    stand = load_stand(models_dir() / "stand_marionette_arm.toml")
+    desired = desired_trajectory(read_animation(models_dir() / "waving_arm.anim.toml"),
+                                 load_mapping(models_dir() / "waving_arm.map.toml"), model, 0.01)
+    system, cost, eta0, _ = tracking_problem(model, desired, 0.01, min_tension=0.5, stand=stand)
+    opt = tracking_optimizer(system, cost, tracking_constraints(system, stand, 0.5)).solve(eta0, schedule="newton")
+    floor = TensionLimit(system, 0.5).tensions(opt.trajectory)[1:].min() + 0.05
+    raised = tracking_optimizer(system, cost, tracking_constraints(system, stand, floor))
+    assert raised.barrier.min_scaled(opt.trajectory) < 0  # the start violates the raised floor
+    restart = raised.solve(opt.trajectory, schedule="newton")
+    direct = raised.solve(eta0, schedule="newton")
+    assert restart.converged and restart.feasible and direct.converged, (restart.message, direct.message)
+    assert restart.stages[0].delta > 0  # it went through the feasibility phase
+    assert raised.tracking_cost(restart.trajectory) == pytest.approx(raised.tracking_cost(direct.trajectory),
+                                                                     rel=1e-6)
+    assert restart.iterations < direct.iterations, (restart.iterations, direct.iterations)
+
+
 def test_constraint_costs_tracking_and_holds():
     """A floor that the unconstrained optimum violates: the constrained optimum keeps it,
     tracks worse, and the report names the active intervals."""

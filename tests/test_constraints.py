@@ -65,6 +65,30 @@ def test_beta_derivatives_and_smoothness(delta):
         assert np.all(np.isfinite(v)) and np.all(d2[x < 1] > 0)
 
 
+def test_beta_violation_penalty():
+    """The feasibility phase's violation penalty (docs/constraints.md, eq. 2.4): beta_delta
+    plus ``penalty/2 min(0, x - target)^2``, its derivatives against central differences,
+    C1 at the target, nothing added above it; only with the approximate barrier."""
+    delta, penalty, target = 0.3, 50.0, 0.1
+    x = np.array([-0.7, -0.05, 0.05, 0.2, 0.5, 1.3])
+    v, d1, d2 = beta(x, delta, penalty, target)
+    h = 1e-6
+    vp, d1p, _ = beta(x + h, delta, penalty, target)
+    vm, d1m, _ = beta(x - h, delta, penalty, target)
+    np.testing.assert_allclose(d1, (vp - vm) / (2 * h), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(d2, (d1p - d1m) / (2 * h), rtol=1e-5, atol=1e-4)
+    v0, d10, d20 = beta(x, delta)
+    below = x < target
+    np.testing.assert_allclose(v[below] - v0[below], 0.5 * penalty * (x[below] - target) ** 2, rtol=1e-12)
+    np.testing.assert_array_equal(v[~below], v0[~below])
+    np.testing.assert_array_equal(d2[below], d20[below] + penalty)
+    lo, hi = beta(np.array([target - 1e-9]), delta, penalty, target), beta(np.array([target + 1e-9]), delta,
+                                                                             penalty, target)
+    assert lo[0][0] == pytest.approx(hi[0][0], abs=1e-8) and lo[1][0] == pytest.approx(hi[1][0], abs=1e-6)
+    with pytest.raises(ValueError, match="approximate barrier"):
+        beta(x, 0.0, penalty, target)
+
+
 # ---------------------------------------------------------------- string tension
 def test_tension_rows_are_the_strings_module_tensions():
     arm, sysd, eta = _arm()

@@ -25,7 +25,8 @@ quadrature of ``eps * integral sum_i beta(c_i(t)/s_i) dt``).
 
 :func:`solve_with_barrier` runs the continuation (:class:`Continuation`) inside one
 PRONTO run: while the trajectory violates a constraint, minimize with the approximate
-barrier and shrink ``delta``; as soon as it is strictly feasible, switch to the exact
+barrier plus a penalty on the violations alone (docs/constraints.md, eq. 2.4) and shrink
+``delta``; as soon as it is strictly feasible, switch to the exact
 barrier (every trial that leaves the feasible set then costs ``+inf`` and is rejected
 by the line search, so every later iterate is feasible) and shrink ``eps`` to its final
 value. Each stage's end is recorded with its worst violation. Newton's model uses
@@ -58,7 +59,7 @@ def _relaxed_log(x):
     return v, d1, d2
 
 
-def beta(x, delta):
+def beta(x, delta, penalty=0.0, target=0.0):
     """The barrier ``beta_delta(x)`` of a scaled constraint value ``x = c / s`` and its
     first and second derivatives, elementwise (docs/constraints.md, eqs. 1-2).
 
@@ -69,8 +70,16 @@ def beta(x, delta):
     For ``x <= delta`` it is the second-order Taylor polynomial of ``b`` at ``delta``
     (Hauser and Saccon's quadratic extension: finite for infeasible ``x``, C2).
     ``delta = 0``: the exact barrier (``inf`` and ``nan`` derivatives for ``x <= 0``).
-    ``delta`` must be below 1."""
+    ``delta`` must be below 1. With ``penalty`` (> 0, ``delta > 0`` only) the feasibility
+    phase's violation penalty ``penalty * ½ min(0, x - target)^2`` is added
+    (docs/constraints.md, eq. 2.4): C1 at ``target``, zero above it."""
     x = np.asarray(x, dtype=float)
+    if penalty > 0:
+        if delta <= 0:
+            raise ValueError("the violation penalty goes with the approximate barrier (delta > 0)")
+        v, d1, d2 = beta(x, delta)
+        m = np.minimum(x - target, 0.0)
+        return v + 0.5 * penalty * m * m, d1 + penalty * m, d2 + penalty * (m < 0)
     if delta <= 0:
         ok = x > 0
         v, d1, d2 = _relaxed_log(np.where(ok, x, 1.0))
@@ -117,6 +126,7 @@ class Barrier:
 
     def __init__(self, constraints, dt, epsilon=1.0, delta=0.0, primal_dual=True):
         self.boundary_relax = 1.0  # set by Continuation when eps shrinks (docs/constraints.md §4)
+        self.penalty = 0.0  # the feasibility phase's violation penalty, relative to eps (Continuation)
         self.constraints = tuple(constraints)
         self.dt = float(dt)
         self.epsilon = float(epsilon)
@@ -163,6 +173,18 @@ class Barrier:
             self.duals = new
         self._dual_eta = (eta, scaled)
 
+    #: where the violation penalty starts, in scaled units (a tenth of each row's scale):
+    #: it pulls a violated row a little inside, so that the feasibility phase ends strictly
+    #: feasible (measured against 0.01 and ``delta``: docs/constraints.md §4)
+    penalty_target = 0.1
+
+    def _beta(self, x):
+        """``beta_delta`` of the scaled rows ``x`` with, in the feasibility phase, the
+        violation penalty (:func:`beta`)."""
+        if self.penalty > 0 and self.delta > 0:
+            return beta(x, self.delta, self.penalty, self.penalty_target)
+        return beta(x, self.delta)
+
     def scaled(self, eta):
         """Per constraint object: ``c / s`` (N, m) with unconstrained entries ``inf``."""
         out = []
@@ -174,7 +196,7 @@ class Barrier:
     def value(self, eta) -> float:
         total = 0.0
         for x in self.scaled(eta):
-            v, _, _ = beta(x[np.isfinite(x) | (x < 0)], self.delta)
+            v, _, _ = self._beta(x[np.isfinite(x) | (x < 0)])
             total += float(np.sum(v))
         return self.epsilon * self.dt * total
 
@@ -195,7 +217,7 @@ class Barrier:
         out = []
         for c, x in zip(self.constraints, self.scaled(eta)):
             ok = np.isfinite(x)
-            _, d1, _ = beta(np.where(ok, x, 1.0), self.delta)
+            _, d1, _ = self._beta(np.where(ok, x, 1.0))
             out.append(np.where(ok, -self.epsilon * self.dt * d1 / c.scale, 0.0))
         return out
 
@@ -243,7 +265,7 @@ class Barrier:
         curvature or with ``delta > 0``), and, with ``curvature``, the weights of the
         constraints' own second derivatives (``eps dt beta' / s``) as ``Zf``, ``Zlam``
         and explicit ``HXX, HXU, HUU``."""
-        key = (id(eta), id(lin), self.epsilon, self.delta)
+        key = (id(eta), id(lin), self.epsilon, self.delta, self.penalty)
         out = self._cache.get(key)
         if out is None:
             out = self._cache = {}
@@ -295,7 +317,7 @@ class Barrier:
         g1s, g2s, jacobians = [], [], []
         for i, (c, x) in enumerate(zip(self.constraints, scaled)):
             active = np.isfinite(x)
-            _, d1, d2 = beta(np.where(active, x, 1.0), self.delta)
+            _, d1, d2 = self._beta(np.where(active, x, 1.0))
             g1 = np.where(active, w * d1 / c.scale, 0.0)          # d B / d c
             if pd:  # primal-dual, regularized: nu / c in place of eps / c^2 (the plain log's)
                 d2 = self.duals[i] / (self.epsilon * np.where(active, x, 1.0))
@@ -427,8 +449,10 @@ class Barrier:
 @dataclass
 class BarrierStage:
     """One stage of the continuation: its ``epsilon`` and ``delta``, the iteration at
-    which it ended, its cost (tracking + barrier) and barrier value there, and the worst
-    violation per constraint row (0 where it holds)."""
+    which it ended, its cost (tracking + barrier) and barrier value there, the worst
+    violation per constraint row (0 where it holds), the smallest scaled row, and the
+    weight of the violation penalty (``feasibility_epsilon`` in the feasibility phase,
+    else 0)."""
 
     epsilon: float
     delta: float
@@ -437,9 +461,11 @@ class BarrierStage:
     barrier: float
     worst: dict = field(default_factory=dict)
     min_scaled: float = float("nan")
+    penalty: float = 0.0
 
     def as_dict(self) -> dict:
-        return {"epsilon": self.epsilon, "delta": self.delta, "end_iteration": self.end_iteration,
+        return {"epsilon": self.epsilon, "delta": self.delta, "penalty": self.penalty,
+                "end_iteration": self.end_iteration,
                 "cost": self.cost, "barrier": self.barrier, "min_scaled": self.min_scaled,
                 "worst_violation": {k: v for k, v in self.worst.items() if v > 0}}
 
@@ -450,10 +476,13 @@ class Continuation:
     stage is solved well enough; see the module docstring and docs/constraints.md).
 
     Phase 1, while the trajectory violates a constraint (a feasibility phase): the
-    approximate barrier, weighted ``feasibility_epsilon`` so that reducing the violation
-    comes before tracking, with ``delta`` shrinking by ``delta_shrink`` per stage (a
-    stage ends when ``-Dg.zeta <= 1e-3 g``; at most ``max_infeasible_stages``); it ends
-    as soon as the trajectory is strictly feasible.
+    approximate barrier at the initial ``eps`` plus the violation penalty
+    ``feasibility_epsilon dt sum ½ min(0, x - t)^2`` (``t`` =
+    :attr:`Barrier.penalty_target`; docs/constraints.md, eq. 2.4), so that the violated
+    rows are pulled inside while the others keep their usual barrier, with ``delta``
+    shrinking by ``delta_shrink`` per stage (a stage ends when ``-Dg.zeta <= 1e-3 g``; at
+    most ``max_infeasible_stages``); it ends as soon as the trajectory is strictly
+    feasible.
     Phase 2: the exact barrier, ``eps`` shrinking by ``shrink`` per stage to
     ``epsilon_final``. A stage other than the last is solved well enough when
     ``-Dg.zeta <= stage_tol * eps * T`` (``T = N dt``: the barrier's own size is
@@ -471,6 +500,9 @@ class Continuation:
     max_infeasible_stages : int
     stage_tol : float
         Relative tolerance of intermediate stages (see above).
+    feasibility_epsilon : float
+        Weight of the violation penalty in phase 1 [cost units per second per squared
+        scaled unit], at least the initial ``eps``.
     """
 
     def __init__(self, barrier, epsilon=(100.0, 0.01), shrink=0.1, delta0=0.5, delta_shrink=0.2,
@@ -500,7 +532,8 @@ class Continuation:
         """Set the first stage for the initial trajectory ``eta``."""
         b = self.barrier
         feasible = b.min_scaled(eta) > 0
-        b.epsilon = self.epsilon0 if feasible else self.feasibility_epsilon
+        b.epsilon = self.epsilon0
+        b.penalty = 0.0 if feasible else self.feasibility_epsilon / self.epsilon0
         b.delta = 0.0 if feasible else self.delta0
         b.boundary_relax = 1.0  # a stage after a shrink relaxes it (advance); not the first
         b.reset_duals()
@@ -514,7 +547,7 @@ class Continuation:
     def _close(self, eta, g, iteration):
         b = self.barrier
         self.stages.append(BarrierStage(b.epsilon, b.delta, iteration, float(g), b.value(eta), b.worst(eta),
-                                        b.min_scaled(eta)))
+                                        b.min_scaled(eta), b.epsilon * b.penalty))
 
     def advance(self, eta, g, dgz, solved, iteration=None):
         """Move to the next stage if this one is done; returns a note, or None."""
@@ -523,7 +556,7 @@ class Continuation:
         if b.delta > 0:
             if b.min_scaled(eta) > 0:  # strictly feasible: the exact barrier from now on
                 self._close(eta, g, it)
-                b.delta, b.epsilon = 0.0, self.epsilon0
+                b.delta, b.epsilon, b.penalty = 0.0, self.epsilon0, 0.0
                 b.reset_duals()
                 return f"barrier: feasible, exact barrier (eps {b.epsilon:g})"
             if not solved and -dgz > 1e-3 * abs(g):

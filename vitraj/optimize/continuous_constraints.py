@@ -46,7 +46,7 @@ import numpy as np
 from scipy.linalg import solveh_banded
 
 from ..dynamics.piecewise import Piecewise
-from .barrier import Barrier, beta
+from .barrier import Barrier
 from .constraints import DEFAULT_MIN_TENSION, LinearLimits, TensionLimit
 
 __all__ = ["ContinuousTensionLimit", "ContinuousLinearLimits", "ContinuousBarrier", "continuous_stand_limits",
@@ -447,7 +447,7 @@ class ContinuousBarrier(Barrier):
         w = self.samples(traj).w
         total = 0.0
         for x in self.scaled(traj):
-            v, _, _ = beta(x, self.delta)
+            v, _, _ = self._beta(x)
             if not np.all(np.isfinite(v)):
                 return np.inf
             total += float(w @ v.sum(axis=1))
@@ -483,7 +483,7 @@ class ContinuousBarrier(Barrier):
         out = []
         for c, x in zip(self.constraints, self.scaled(traj)):
             ok = np.isfinite(x)
-            _, d1, _ = beta(np.where(ok, x, 1.0), self.delta)
+            _, d1, _ = self._beta(np.where(ok, x, 1.0))
             out.append(np.where(ok, -self.epsilon * d1 / c.scale, 0.0))
         return out
 
@@ -519,7 +519,7 @@ class ContinuousBarrier(Barrier):
         out = []
         for i, (c, x) in enumerate(zip(self.constraints, scaled)):
             ok = np.isfinite(x)
-            _, d1, d2 = beta(np.where(ok, x, 1.0), self.delta)
+            _, d1, d2 = self._beta(np.where(ok, x, 1.0))
             if duals is not None:  # primal-dual: nu / x in place of eps / x^2
                 d2 = duals[i] / (self.epsilon * np.where(ok, x, 1.0))
             out.append((np.where(ok, self.epsilon * d1 / c.scale, 0.0),
@@ -563,14 +563,14 @@ class ContinuousBarrier(Barrier):
         the Hessian is the Gauss-Newton part only."""
         s = Samples(self.dyn, np.zeros(len(X)), X, U)
         scaled = [v / c.scale for c, v in zip(self.constraints, self.row_values(s))]
-        l = self.epsilon * sum(beta(x, self.delta)[0].sum(axis=1) for x in scaled)
+        l = self.epsilon * sum(self._beta(x)[0].sum(axis=1) for x in scaled)
         jac = [c.jacobians(s) for c in self.constraints]
         return (l,) + self._derivatives(s, self._weights(scaled), jac, curvature)
 
     def _node_derivatives(self, traj, curvature):
         """:meth:`_derivatives` at ``traj``'s nodes, primal-dual when the barrier is exact
         (cached per trajectory and barrier parameters)."""
-        key = ("derivatives", curvature, self.epsilon, self.delta, self.primal_dual)
+        key = ("derivatives", curvature, self.epsilon, self.delta, self.penalty, self.primal_dual)
         cache = traj._cache
         if cache.get(key) is None:
             s = self.samples(traj)
