@@ -99,6 +99,24 @@ def test_default_optimize_keeps_strings_pulling_within_the_stand(tmp_path, capsy
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
+def test_a_run_that_does_not_converge_says_so(tmp_path, capsys):
+    """A run stopped before it converged keeps every constraint (exit 0), but it is not
+    an optimum: a warning says so even with --quiet, and the limits it sits at are not
+    called what the marionette can do."""
+    out = tmp_path / "short"
+    assert main(["optimize", "--max-iter", "20", "--out", str(out), "--no-figures"]) == 0
+    captured = capsys.readouterr()
+    meta = json.loads((out / "result.json").read_text())
+    assert not meta["converged"] and meta["constraints"]["feasible"]
+    warning = [line for line in captured.err.splitlines() if line.startswith("warning: the optimizer did not converge")]
+    assert len(warning) == 1 and "--max-iter raises the limit" in warning[0]
+    limits = [line for line in captured.out.splitlines() if line.startswith("at its limit:")]
+    assert limits and all("not necessarily the best" in line and "can do, not what" not in line for line in limits)
+    assert main(["optimize", "--max-iter", "20", "--out", str(out), "--no-figures", "-q"]) == 0
+    captured = capsys.readouterr()
+    assert captured.out == "" and "did not converge" in captured.err
+
+
 def test_progress_line_names_what_each_iteration_did():
     # the notes exactly as the discrete optimizer writes them (default run, iterations 0,
     # 17 and 24 of `vitraj optimize`; a failed line search that ends a barrier stage; a

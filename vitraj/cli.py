@@ -224,10 +224,16 @@ def cmd_optimize(args):
                f"{meta['iterations']} iterations in {meta['optimizer_time_s']:.3f} s of optimizer time; cost "
                f"{meta['initial_cost']:.6g} -> {meta['final_cost']:.6g}; wrote {out}")
     _say_strings(args, meta["strings"])
-    _say_constraints(args, meta["constraints"])
+    cons = meta["constraints"]
+    if not result.converged and (not cons["rows"] or cons["feasible"]):
+        kept = "keeps every constraint but " if cons["rows"] else ""
+        hint = "; --max-iter raises the limit" if meta["message"].startswith("maximum number of iterations") else ""
+        print(f"warning: the optimizer did not converge ({meta['message']}): the result {kept}is not an optimum, "
+              f"and a motion closer to the animation may exist (result.json: converged, message){hint}",
+              file=sys.stderr)
+    _say_constraints(args, cons, converged=result.converged)
     if result.replay is not None:
         _say_replay(args, result.replay, floor=meta["constraints"].get("min_tension_N"))
-    cons = meta["constraints"]
     if cons["rows"] and not cons["feasible"]:
         worst = ", ".join(f"{k} by {v:.3g}" for k, v in list(cons["worst_violation"].items())[:3])
         print(f"vitraj optimize: error: the result violates its constraints ({worst}): it is not a trajectory "
@@ -291,18 +297,23 @@ def cmd_sweep(args):
     return 0
 
 
-def _say_constraints(args, cons):
-    """Name, per constraint row, the time the optimum spends at its bound."""
+def _say_constraints(args, cons, converged=True):
+    """Name, per constraint row, the time the result spends at its bound. Of an optimum
+    that is what the marionette can do instead of what the animation asks; of a run that
+    did not converge it is only what shapes that result (a better motion may exist: the
+    hard waves within the stand end at 7-29 times the cost IPOPT finds,
+    docs/constraints.md §5)."""
     if not cons["active"]:
         return
     by_row = {}
     for r in cons["active"]:
         by_row.setdefault(r["constraint"], []).append(r)
+    what = ("the motion there is what the marionette can do, not what the animation asks" if converged else
+            "the run did not converge, so the motion there is not necessarily the best the marionette can do")
     for name, runs in by_row.items():
         total = sum(r["t_end"] - r["t_start"] for r in runs)
         spans = ", ".join(f"{r['t_start']:.2f}-{r['t_end']:.2f} s" for r in runs[:4]) + (" ..." if len(runs) > 4 else "")
-        _say(args, f"at its limit: {name} for {total:.2f} s ({spans}); the motion there is what the marionette "
-                   "can do, not what the animation asks")
+        _say(args, f"at its limit: {name} for {total:.2f} s ({spans}); {what}")
 
 
 def _say_replay(args, replay, tolerance=0.02, floor=None):
