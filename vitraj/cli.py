@@ -301,8 +301,8 @@ def _say_constraints(args, cons, converged=True):
     """Name, per constraint row, the time the result spends at its bound. Of an optimum
     that is what the marionette can do instead of what the animation asks; of a run that
     did not converge it is only what shapes that result (a better motion may exist: the
-    hard waves within the stand end at 7-29 times the cost IPOPT finds,
-    docs/constraints.md §5)."""
+    hard waves and two random gestures within the stand end at 1.8-29 times the cost
+    IPOPT finds, docs/constraints.md §5)."""
     if not cons["active"]:
         return
     by_row = {}
