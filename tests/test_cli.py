@@ -133,3 +133,18 @@ def test_progress_line_names_what_each_iteration_did():
         "  (line search failed; barrier: eps 1)"
     failed = "newton: Gamma_k = R_k + B_k^T P_(k+1) B_k is not positive definite at step k=9"
     assert _iteration_notes([failed], "quasi-newton") == "  (fallback from newton)"
+
+
+def test_a_result_that_violates_its_constraints_is_said_so(tmp_path, capsys):
+    """A floor no string reaches: optimize writes the result, names the violated row as
+    violated (not "at its limit"), does not claim the floor holds, and exits 1; `vitraj
+    play` of that result warns that the marionette cannot do it."""
+    out = tmp_path / "infeasible"
+    assert main(["optimize", "--duration", "0.5", "--max-iter", "10", "--min-tension", "1e6", "--out", str(out),
+                 "--no-figures"]) == 1
+    captured = capsys.readouterr()
+    assert any(line.startswith("violated: string tension >= 1e+06") for line in captured.out.splitlines())
+    assert "at its limit" not in captured.out and "floor holds" not in captured.out
+    assert "violates its constraints" in captured.err
+    assert main(["play", str(out), "--simulate", "--out", str(tmp_path / "play")]) == 0
+    assert "result.json says the result violates its constraints" in capsys.readouterr().err

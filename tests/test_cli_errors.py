@@ -108,6 +108,78 @@ def test_bad_output_directories(tmp_path, capsys, monkeypatch, where):
     assert sorted(os.listdir(tmp_path)) == ["notes.txt", "thesis"]
 
 
+def _stand_variant(tmp, name, edit):
+    """The shipped marionette-arm stand with ``edit(text) -> text`` applied, as ``name``."""
+    path = tmp / name
+    path.write_text(edit((MODELS / "stand_marionette_arm.toml").read_text()))
+    return path
+
+
+def _without_winch(text):
+    return text[:text.index("[[axis]]", text.index("[[axis]]") + 1)]
+
+
+STANDS = [
+    # what the stand gets wrong, the edit, what the one line must name
+    ("another model", lambda t: t.replace('model = "marionette_arm"', 'model = "pendulum"'), "stand.model"),
+    ("an axis driving no string input", lambda t: t.replace('drives = "string_x"', 'drives = "string_y"'),
+     "axis[0].drives"),
+    ("an axis driving a joint", lambda t: t.replace('drives = "string_x"', 'drives = "shoulder"'), "axis[0].drives"),
+    ("no winch", _without_winch, "no axis drives string_length"),
+    ("a travel the start is outside", lambda t: t.replace("position_min = -0.8", "position_min = 1.05", 1).replace("home = 0.5", "home = 1.2", 1)
+     .replace("carriage = 0.5", "carriage = 1.2", 1),
+     "axis[0] (carriage): the start places string_x"),
+]
+
+
+@pytest.mark.parametrize("what,edit,needle", STANDS, ids=[s[0] for s in STANDS])
+@pytest.mark.parametrize("method", ["discrete", "continuous"])
+def test_stands_the_run_cannot_use_are_refused_before_it(tmp_path, capsys, what, edit, needle, method):
+    """A stand for another model, one whose axes do not drive the model's string inputs,
+    or one whose travel the start lies outside: one line naming the stand file and key,
+    exit 2, before any kernel or optimization (`vitraj play` would refuse the result, or
+    no trajectory from the start keeps the stand)."""
+    stand = _stand_variant(tmp_path, "bad.stand.toml", edit)
+    code, err = _run(["optimize", "--stand", stand, "--method", method, "--duration", "0.5", "--max-iter", "2",
+                      "--out", tmp_path / "out", "-q"], capsys)
+    assert code == 2, err
+    _assert_one_line(err, "bad.stand.toml", needle)
+    assert not (tmp_path / "out").exists()
+
+
+def test_start_outside_the_joint_limits_is_refused(tmp_path, capsys):
+    """A model whose shoulder limits exclude the wave's first pose (0.2 rad): one line
+    naming the model file and the joint's limits, exit 2, before the run."""
+    text = (MODELS / "marionette_arm.toml").read_text()
+    text = text.replace('stand = "stand_marionette_arm.toml"', f'stand = "{MODELS / "stand_marionette_arm.toml"}"')
+    head, frame = text.split('config = "shoulder"', 1)
+    model = tmp_path / "limited.toml"
+    model.write_text(head + 'config = "shoulder"\nlimits = [1.0, 2.0]' + frame)
+    code, err = _run(["optimize", model, "--duration", "0.5", "--out", tmp_path / "out", "-q"], capsys)
+    assert code == 2, err
+    _assert_one_line(err, "limited.toml", "shoulder.limits", "outside its limits 1..2")
+
+
+@pytest.mark.parametrize("value", ["1.0", "5.0", "0.0"])
+def test_barrier_delta0_outside_the_unit_interval_is_refused(tmp_path, capsys, value):
+    """beta_delta needs 0 < delta < 1: a problem file's delta0 is checked up front, even
+    when the feasibility phase would not run."""
+    problem = tmp_path / "p.problem.toml"
+    problem.write_text(f'version = 1\nmodel = "{MODELS / "marionette_arm.toml"}"\n[animation]\n'
+                       f'file = "{MODELS / "waving_arm.anim.toml"}"\nmapping = "{MODELS / "waving_arm.map.toml"}"\n'
+                       f'[barrier]\ndelta0 = {value}\n')
+    code, err = _run(["optimize", "--problem", problem, "--duration", "0.5", "--out", tmp_path / "out", "-q"], capsys)
+    assert code == 2, err
+    _assert_one_line(err, "p.problem.toml", "barrier.delta0", "(0, 1)")
+
+
+@pytest.mark.parametrize("flag", ["--stand", "--animation", "--mapping"])
+def test_empty_file_flags_are_named(tmp_path, capsys, flag):
+    code, err = _run(["optimize", flag, "", "--out", tmp_path / "out", "-q"], capsys)
+    assert code == 2
+    _assert_one_line(err, f"{flag}: must name a file, got an empty string")
+
+
 def test_singular_initial_pose_is_named(tmp_path, capsys):
     """The arm hanging straight below its string's origin: the string cannot act on the
     joints there (its gradient on them vanishes); say so, do not crash in linear algebra."""

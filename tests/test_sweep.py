@@ -278,3 +278,19 @@ def test_bad_sweep_file_on_the_command_line(tmp_path, capsys):
     assert main(["sweep", str(sweep_file(tmp_path, FOUR)), "--out", str(tmp_path / "thesis")]) == 2
     assert "not one (no vitraj-sweep.json)" in capsys.readouterr().err
     assert sorted(os.listdir(tmp_path / "thesis")) == ["notes.txt"]
+
+
+def test_a_stand_the_model_cannot_play_on_is_refused_before_the_fan_out(tmp_path, capsys):
+    """A case whose stand drives something the model does not have (the 2-string bench
+    stand for the marionette arm): one line naming the stand file, its key and the
+    case, exit 2, and no sweep directory (before this was checked, the cases failed in
+    the workers and the sweep exited 1)."""
+    path = sweep_file(tmp_path, SHORT + f"""
+[[axis]]
+key = "constraints.stand"
+values = ["auto", "{ROOT / 'models' / 'stand_bench.toml'}"]
+""")
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "stand_bench.toml: axis[0].drives" in err and "case stand=stand_bench.toml" in err
+    assert not (tmp_path / "o").exists()

@@ -328,13 +328,25 @@ def _stand_of(model, value):
     if value in (None, "none"):
         return None, None
     if not isinstance(value, (str, Path)):
+        from .playback.stand import check_for_model
+
+        check_for_model(value, model.name, model.kinematic_names)
         return value, getattr(value, "path", None)
-    from .playback.stand import load_stand
+    from .playback.stand import StandFileError, check_for_model, load_stand
 
     path = model.stand_path() if value == "model" else Path(value)
     if path is None:
         return None, None
-    return load_stand(path), path
+    try:
+        stand = load_stand(path)
+        check_for_model(stand, model.name, model.kinematic_names)
+    except StandFileError as exc:
+        if value != "model":
+            raise
+        # say which file pointed at it: the model file's stand key
+        raise StandFileError(f"{exc} (the stand that {getattr(model, 'source', None) or model.name} names: "
+                             "model.stand)") from None
+    return stand, path
 
 
 def _execute(model, desired, settings, *, observers=(), say=None, model_path=None, q0=None, problem=None):

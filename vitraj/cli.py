@@ -2,8 +2,10 @@
 
 Exit codes: 0 a result was written (for ``optimize``, ``result.json`` says whether it
 converged: non-convergence returns the best admissible trajectory found, with a
-warning), 1 the run failed (e.g. the integrator could not converge), 2 bad input
-(usage, model, animation or mapping files).
+warning), 1 the run failed (e.g. the integrator could not converge; for ``optimize``
+also a result that violates its constraints, which is written but is not a trajectory
+the marionette can do), 2 bad input (usage; model, animation, mapping, stand or problem
+files; a start the constraints cannot hold).
 """
 
 from __future__ import annotations
@@ -175,6 +177,8 @@ def optimize_problem(args):
             continue
         if dest == "stand" and v.lower() == "none":
             v = "none"
+        if dest in ("model", "animation", "mapping", "retarget", "stand") and not str(v).strip():
+            raise UsageError(f"{_flag(dest)}: must name a file, got an empty string")
         values[key], labels[key] = v, _flag(dest)
     if args.hold is not None:
         values.update({"initial.pose": "hold", "initial.hold": args.hold})
@@ -233,7 +237,7 @@ def cmd_optimize(args):
               file=sys.stderr)
     _say_constraints(args, cons, converged=result.converged)
     if result.replay is not None:
-        _say_replay(args, result.replay, floor=meta["constraints"].get("min_tension_N"))
+        _say_replay(args, result.replay, floor=cons.get("min_tension_N"), feasible=cons["feasible"])
     if cons["rows"] and not cons["feasible"]:
         worst = ", ".join(f"{k} by {v:.3g}" for k, v in list(cons["worst_violation"].items())[:3])
         print(f"vitraj optimize: error: the result violates its constraints ({worst}): it is not a trajectory "
@@ -307,16 +311,20 @@ def _say_constraints(args, cons, converged=True):
         return
     by_row = {}
     for r in cons["active"]:
-        by_row.setdefault(r["constraint"], []).append(r)
+        by_row.setdefault((r["constraint"], r["min_margin"] < 0), []).append(r)
     what = ("the motion there is what the marionette can do, not what the animation asks" if converged else
             "the run did not converge, so the motion there is not necessarily the best the marionette can do")
-    for name, runs in by_row.items():
+    for (name, violated), runs in by_row.items():
         total = sum(r["t_end"] - r["t_start"] for r in runs)
         spans = ", ".join(f"{r['t_start']:.2f}-{r['t_end']:.2f} s" for r in runs[:4]) + (" ..." if len(runs) > 4 else "")
-        _say(args, f"at its limit: {name} for {total:.2f} s ({spans}); {what}")
+        if violated:  # the error at the end says the result is not a marionette trajectory
+            worst = -min(r["min_margin"] for r in runs)
+            _say(args, f"violated: {name}, by up to {worst:.3g}, for {total:.2f} s ({spans})")
+        else:
+            _say(args, f"at its limit: {name} for {total:.2f} s ({spans}); {what}")
 
 
-def _say_replay(args, replay, tolerance=0.02, floor=None):
+def _say_replay(args, replay, tolerance=0.02, floor=None, feasible=True):
     """Report the replay on a finer step; warn (even with --quiet) when the trajectory is
     further than ``tolerance`` (rad or m) from it, when the replay failed, or when a
     string goes slack on the finer step (tension below 0; the optimizer holds the
@@ -334,7 +342,8 @@ def _say_replay(args, replay, tolerance=0.02, floor=None):
     if floor is not None and replay.min_tension:
         name, low = min(replay.min_tension.items(), key=lambda kv: kv[1])
         where = (f"the {floor:g} N floor holds for the tension averaged over each {replay.dt:g} s step; "
-                 "result.json: discretization.min_tension_N")
+                 "result.json: discretization.min_tension_N") if feasible else \
+            "result.json: discretization.min_tension_N"
         if low < 0:
             print(f"warning: on the {replay.replay_dt:g} s replay the string '{name}' goes slack: its tension "
                   f"falls to {low:.3g} N within a step ({where})", file=sys.stderr)
@@ -382,7 +391,7 @@ def build_parser():
     s.add_argument("--mapping", help="mapping file (default: models/waving_arm.map.toml)")
     s.add_argument("--method", choices=["discrete", "continuous"], default=None,
                    help="time base of the optimizer (default: the problem's, discrete)")
-    s.add_argument("--dt", type=positive_seconds, default=None, help="time step in s (default 0.01)")
+    s.add_argument("--dt", type=positive_seconds, default=None, help="time step in s (default: the problem's, 0.01)")
     s.add_argument("--duration", type=positive_seconds, default=None,
                    help="seconds of animation to use (default: all)")
     s.add_argument("--start", type=nonneg_seconds, default=None, metavar="S",
@@ -395,14 +404,15 @@ def build_parser():
     s.add_argument("--follow", action="store_true",
                    help="with --hold: the strings' desired origins travel with their hooks across the ground "
                         "(a walking marionette)")
-    s.add_argument("--max-iter", type=nonneg_int, default=None, help="iteration limit (default 100)")
+    s.add_argument("--max-iter", type=nonneg_int, default=None, help="iteration limit (default: the problem's, 100)")
     s.add_argument("--stand", metavar="FILE|none",
                    help="stand file: keep the string inputs within its axis limits (at 95%%), so that "
-                        "`vitraj play` accepts the result (default: the stand the model file names; "
+                        "`vitraj play` accepts the result; it must be built for the model and drive every "
+                        "string input (default: the problem's, the stand the model file names; "
                         "'none': no stand limits)")
     s.add_argument("--min-tension", type=_min_tension, default=None, metavar="N|none",
-                   help=f"keep every string's tension at least N newtons: strings only pull (default "
-                        f"{DEFAULT_MIN_TENSION} N; 'none': strings may push)")
+                   help=f"keep every string's tension at least N newtons: strings only pull (default: the "
+                        f"problem's, {DEFAULT_MIN_TENSION} N; 'none': strings may push)")
     s.add_argument("--out", default="out/optimize", help="output directory (default out/optimize)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     common(s)
@@ -455,10 +465,11 @@ def main(argv=None):
     bad_input, failed = (), ()
     if args.command in ("optimize", "sweep"):  # their modules only for them (inspect stays quick)
         from .api import NoHeldStartError
+        from .pipeline import InfeasibleStartError
         from .problem import ProblemFileError
         from .sweep import SweepDirError
 
-        bad_input, failed = (ProblemFileError, SweepDirError), (NoHeldStartError,)
+        bad_input, failed = (ProblemFileError, SweepDirError, InfeasibleStartError), (NoHeldStartError,)
     try:
         return {"inspect": cmd_inspect, "simulate": cmd_simulate, "optimize": cmd_optimize,
                 "sweep": cmd_sweep}[args.command](args)

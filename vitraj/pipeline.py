@@ -18,7 +18,14 @@ from .dynamics.discrete import DiscreteSystem
 from .dynamics.strings import string_rows, string_tensions, world_points
 from .dynamics.vi import ConvergenceError, MidpointVI, SingularPoseError, project_configuration, singular_constraints
 from .model.elements import DistanceConstraint
-from .optimize.constraints import DEFAULT_MIN_TENSION, TensionLimit, configuration_limits, reach_limits, stand_limits
+from .optimize.constraints import (
+    DEFAULT_MIN_TENSION,
+    TensionLimit,
+    configuration_limits,
+    reach_limits,
+    stand_limits,
+    unreachable_start,
+)
 from .optimize.cost import TrackingCost, kinematic_acceleration_weights
 from .optimize.discrete import DiscreteProblem, desired_states, initial_trajectory
 from .optimize.free_paths import smooth_free_path
@@ -200,6 +207,28 @@ class Weights:
                 "kinematic_acceleration": dict(zip(K, self._per_name(self.kinematic_acceleration, K,
                                                                      "kinematic_acceleration").tolist())),
                 "terminal_s": float(self.terminal), "units": "per second (docs/units.md)"}
+
+
+class InfeasibleStartError(ValueError):
+    """The initial state fixes a start that the constraints cannot hold: a string input
+    beyond what its stand axis reaches in the first step, or a joint beyond its limits
+    (:func:`~vitraj.optimize.constraints.unreachable_start`). Raised before optimizing;
+    the message names the file, the key and the reason."""
+
+
+def check_start(model, stand, q0, v0, dt, joint_limits):
+    """Raise :class:`InfeasibleStartError` when no trajectory from the start ``q0``
+    (kinematic velocities ``v0``) keeps ``stand``'s limits and the joint limits (``dt``:
+    the discrete step; None: continuous time)."""
+    reasons = unreachable_start(model, stand, q0, v0, dt, joint_limits)
+    if reasons:
+        fixes = ["a first pose of the animation inside them"]
+        if any(".limits:" in r for r in reasons):
+            fixes.append("joint limits that hold the start")
+        if any(": axis[" in r for r in reasons):
+            fixes.append("a stand whose travel holds the start, or no stand (--stand none)")
+        raise InfeasibleStartError("; ".join(reasons) + ": no trajectory from this start keeps the constraints "
+                                   f"(use {', or '.join(fixes)})")
 
 
 class WeightError(ValueError):
@@ -417,6 +446,8 @@ def run_tracking(model, desired, dt, schedule=None, max_iter=100, observers=(), 
     :meth:`DiscreteProblem.solve` (e.g. the barrier's ``epsilon``). Returns TrackingRun."""
     system, cost, eta0, resolved = tracking_problem(model, desired, dt, weights, tol=tol, min_tension=min_tension,
                                                     q0=q0, initial=initial, stand=stand)
+    nq, nd = system.nq, system.nd
+    check_start(model, stand, eta0.X[0, :nq], eta0.X[0, nq + nd:], dt, joint_limits)
     constraints = tracking_constraints(system, stand, min_tension, joint_limits)
     problem = tracking_optimizer(system, cost, constraints)
     if schedule is None:
@@ -492,6 +523,8 @@ def run_tracking_continuous(model, desired, schedule=None, max_iter=100, weights
     weights = Weights() if weights is None else weights
     problem, cost, eta0 = continuous_tracking_problem(model, desired, weights, integration_rtol, baumgarte, stand,
                                                       min_tension, joint_limits)
+    x0 = np.asarray(eta0.x[0], float)
+    check_start(model, stand, x0[:model.nq], x0[model.nq:][list(model.kinematic_indices)], None, joint_limits)
     constraints = problem.barrier is not None
     if schedule is None:
         schedule = (("quasi-newton", 2), ("newton", None))

@@ -324,7 +324,7 @@ def _validate(data: dict, origins: _Origins, base: Path) -> dict:
                       f"{describe(b.get('epsilon'))}")
     bar["epsilon"] = eps
     bar["shrink"] = c.fraction(b, "shrink", "barrier", db["shrink"])
-    bar["delta0"] = c.positive(b, "delta0", "barrier", db["delta0"])
+    bar["delta0"] = c.fraction(b, "delta0", "barrier", db["delta0"])  # beta_delta needs delta < 1
     bar["delta_shrink"] = c.fraction(b, "delta_shrink", "barrier", db["delta_shrink"])
     bar["max_infeasible_stages"] = c.integer(b.get("max_infeasible_stages", db["max_infeasible_stages"]),
                                              "barrier.max_infeasible_stages", nonneg=True)

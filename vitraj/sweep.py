@@ -396,6 +396,25 @@ def _check_out(out: Path, sweep: Sweep) -> None:
         raise SweepDirError(f"{out}: the sweep directory must not be the current directory or one of its parents")
 
 
+def _check_stands(sweep: Sweep) -> None:
+    """Every case's stand is one its model's results can be played on
+    (:func:`vitraj.playback.stand.check_for_model`), before anything is written or run:
+    a StandFileError naming the stand file, the key and the case."""
+    from .api import _stand_of
+    from .model.files import load_model
+    from .playback.stand import StandFileError
+
+    models = {}
+    for case in sweep.cases:
+        path = case.problem["model"]
+        model = models[path] if path in models else models.setdefault(path, load_model(path))
+        stand = case.problem["constraints.stand"]
+        try:
+            _stand_of(model, "model" if stand == "auto" else stand)
+        except StandFileError as exc:
+            raise StandFileError(f"{exc} (sweep {sweep.path}, case {case.label})") from None
+
+
 def _finished(case: Case, out: Path) -> bool:
     """The case's result is there, made from the same problem by this vitraj version (a
     result of another version is not the current code's, so the case is run again)."""
@@ -486,6 +505,7 @@ def run_sweep(sweep: Sweep, out_dir, *, scheduler=None, workers=None, force=Fals
 
     out = Path(out_dir).absolute()
     _check_out(out, sweep)
+    _check_stands(sweep)
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / SWEEP_MARKER, {"format": "vitraj-sweep", "version": 1, "sweep": str(sweep.path),
                                      "name": sweep.name})
@@ -505,6 +525,7 @@ def run_sweep(sweep: Sweep, out_dir, *, scheduler=None, workers=None, force=Fals
     for model_path, method in prepared:
         prepare_kernels(load_model(model_path), method, say=(lambda m: say("  " + m)) if say else None)
     times["kernels_s"] = time.perf_counter() - t0
+
 
     cluster = None
     dashboard = None

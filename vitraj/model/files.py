@@ -608,6 +608,9 @@ class _Loader:
                     if kin:
                         raise e.error("limits", "limits apply to dynamic configurations; a kinematic one is "
                                                 "limited by its stand file")
+                    if any(math.isnan(float(x)) for x in v):
+                        raise e.error("limits", f"limits must be numbers (-inf and inf for no limit), got "
+                                                f"{_describe(v)}")
                     if not v[0] < v[1]:
                         raise e.error("limits", f"lower must be below upper, got {_describe(v)}")
                     limits = tuple(float(x) for x in v)

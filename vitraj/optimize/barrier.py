@@ -495,7 +495,7 @@ class Continuation:
         Initial and final ``eps`` [cost units per second], ``initial >= final > 0``.
     shrink : float in (0, 1)
     delta0 : float
-        Initial ``delta`` of phase 1 (scaled units), > 0.
+        Initial ``delta`` of phase 1 (scaled units), in (0, 1).
     delta_shrink : float in (0, 1)
     max_infeasible_stages : int
     stage_tol : float
@@ -513,8 +513,8 @@ class Continuation:
         for name, v in (("shrink", shrink), ("delta_shrink", delta_shrink)):
             if not 0 < v < 1:
                 raise ValueError(f"{name} must lie in (0, 1); got {v}")
-        if not delta0 > 0:
-            raise ValueError(f"delta0 must be positive; got {delta0}")
+        if not 0 < delta0 < 1:
+            raise ValueError(f"delta0 must lie in (0, 1); got {delta0}")
         self.barrier = barrier
         self.epsilon0, self.epsilon_final = eps0, eps_final
         self.shrink, self.delta0, self.delta_shrink = float(shrink), float(delta0), float(delta_shrink)

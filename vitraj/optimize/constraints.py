@@ -41,7 +41,7 @@ import numpy as np
 from ..dynamics.strings import string_rows
 
 __all__ = ["DEFAULT_MIN_TENSION", "TensionLimit", "LinearLimits", "ReachLimit", "ConfigurationLimits",
-           "stand_limits", "configuration_limits", "chain_reach", "reach_limits"]
+           "stand_limits", "configuration_limits", "chain_reach", "reach_limits", "unreachable_start"]
 
 #: default floor on every string's tension [N]: strings only pull. The floor bounds the
 #: tension averaged over each step; 0.5 N leaves room for its variation within a 10 ms step,
@@ -482,6 +482,52 @@ def stand_limits(system, stand, margin=0.95) -> LinearLimits:
         row(j, -1.0 / dt ** 2, -1.0 / dt, 1.0 / dt ** 2, -amax, amax, ax.acceleration_max,
             f"{ax.drives} acceleration")
     return LinearLimits(np.array(CX), np.array(CU), lo, hi, scale, names, kind="stand")
+
+
+def unreachable_start(model, stand, q0, v0=None, dt=None, joint_limits=True, margin=0.95) -> list:
+    """Why no trajectory from the initial state can keep the constraints that fix its
+    start (empty when one can): a kinematic configuration whose first step cannot reach
+    its axis's travel within the axis's speed and acceleration (``dt``: the discrete
+    step, rows as :func:`stand_limits`; None: continuous time, where the rows hold at
+    the start itself), or a dynamic configuration outside its joint limits (the rows on
+    ``q_1 .. q_N`` cannot hold a step after a start beyond them). ``q0`` (nq,) and ``v0``
+    (the kinematic velocities, default 0) are the start. Returns one-line reasons naming
+    the file and key."""
+    out = []
+    q0 = np.asarray(q0, float)
+    names = list(model.config_names)
+    kin = list(model.kinematic_names)
+    v0 = np.zeros(len(kin)) if v0 is None else np.asarray(v0, float)
+    if stand is not None:
+        src = stand.path or stand.name
+        for i, ax in enumerate(stand.axes):
+            if ax.drives not in kin:
+                continue
+            j = kin.index(ax.drives)
+            q, v = float(q0[names.index(ax.drives)]), float(v0[j])
+            centre, half = 0.5 * (ax.position_min + ax.position_max), 0.5 * (ax.position_max - ax.position_min)
+            lo, hi = centre - margin * half, centre + margin * half
+            vmax, amax = margin * ax.velocity_max, margin * ax.acceleration_max
+            if dt is None:
+                reach_lo, reach_hi, moving = q, q, abs(v) > vmax
+            else:  # the first step's rho within the speed and acceleration rows
+                reach_lo = max(q - vmax * dt, q + dt * v - amax * dt * dt)
+                reach_hi = min(q + vmax * dt, q + dt * v + amax * dt * dt)
+                moving = reach_lo > reach_hi
+            if moving or max(lo, reach_lo) > min(hi, reach_hi):
+                out.append(f"{src}: axis[{i}] ({ax.name}): the start places {ax.drives} at {q:.4g} m"
+                           + (f" moving at {v:.3g} m/s" if v else "")
+                           + f", where no first step stays within the travel {lo:.4g}..{hi:.4g} m "
+                           f"({margin:.0%} of position_min..position_max) at most {vmax:g} m/s and {amax:g} m/s^2")
+    if joint_limits:
+        for name, (lo, hi) in getattr(model, "config_limits", {}).items():
+            if name in kin or name not in names:
+                continue
+            q = float(q0[names.index(name)])
+            if not lo <= q <= hi:
+                out.append(f"{getattr(model, 'source', model.name)}: {name}.limits: the start places {name} at "
+                           f"{q:.4g}, outside its limits {lo:g}..{hi:g}")
+    return out
 
 
 def configuration_limits(system) -> ConfigurationLimits | None:

@@ -210,6 +210,14 @@ def _play_main(argv: list[str]) -> int:
     except (StandFileError, ResultFileError, MismatchError, RateError) as e:
         raise UsageError(str(e)) from None
     say(model_note)
+    cons = meta.get("constraints") if isinstance(meta, dict) else None
+    if isinstance(cons, dict) and cons.get("feasible") is False:  # optimize said so and exited 1
+        worst = cons.get("worst_violation") or {}
+        named = ", ".join(f"{k} by {v:.3g}" for k, v in list(worst.items())[:3] if isinstance(v, (int, float)))
+        print(f"warning: {result.path}: result.json says the result violates its constraints"
+              + (f" ({named})" if named else "") + ": it is not a trajectory the marionette can do; the stand "
+              "plays its inputs within the stand's limits, but the marionette will not move as the result says",
+              file=sys.stderr)
     if a.max_misses is not None:
         stand = dataclasses.replace(stand, max_consecutive_misses=a.max_misses)
     out = _output_dir(a.out)

@@ -62,6 +62,10 @@ def result_model_name(meta: dict | None, result_dir: Path) -> tuple[str | None, 
     how : str
         A short note for messages.
     """
+    if meta and "model" in meta and meta["model"] is not None and not (isinstance(meta["model"], str)
+                                                                       and meta["model"]):
+        raise MismatchError(f"{result_dir / 'result.json'}: model: expected the model file's path (a string), "
+                            f"got {meta['model']!r}")
     if not meta or not isinstance(meta.get("model"), str) or not meta["model"]:
         return None, "result.json names no model"
     f = _model_file(meta, result_dir)

@@ -577,6 +577,33 @@ def _parse_dynamixel(c: _Ctx, data: dict, baud: int, watchdog: float) -> Dynamix
     return cfg
 
 
+def check_for_model(stand: Stand, model_name: str, kinematic_names) -> None:
+    """Check, before an optimization, that ``stand`` can play results of the model
+    ``model_name`` with the kinematic configurations ``kinematic_names``: the stand's
+    ``[stand] model`` (if it names one) is that model, every axis drives one of those
+    configurations, and every one of them is driven by an axis (what ``vitraj play``
+    checks of the result, vitraj.playback.provenance and preflight).
+
+    Raises
+    ------
+    StandFileError
+        Naming the stand file, the key and the reason.
+    """
+    src = stand.path or stand.name
+    kinematic = list(kinematic_names)
+    if stand.model is not None and stand.model != model_name:
+        raise StandFileError(f"{src}: stand.model: the stand is built for model {stand.model!r}, not for "
+                             f"{model_name!r}; use a stand file for {model_name!r} (or --stand none)")
+    for i, ax in enumerate(stand.axes):
+        if ax.drives not in kinematic:
+            raise StandFileError(f"{src}: axis[{i}].drives: {ax.drives!r} is not a kinematic configuration of "
+                                 f"model {model_name!r} ({', '.join(kinematic) or 'it has none'})")
+    undriven = [k for k in kinematic if k not in stand.drives]
+    if undriven:
+        raise StandFileError(f"{src}: axis: no axis drives {', '.join(undriven)} of model {model_name!r}; "
+                             "a stand must drive every string input to play the result")
+
+
 def check_rate(stand: Stand, rate: float) -> float:
     """Check that the stand can run at ``rate`` Hz; return it.
 
