@@ -284,3 +284,28 @@ def test_barrier_value_mask_and_report():
     assert covered == int(np.count_nonzero(x[1:] <= 0.02))
     exact = Barrier([TensionLimit(sysd, floor)], sysd.dt, epsilon=2.0, delta=0.0)
     assert exact.value(eta) == np.inf and exact.min_scaled(eta) < 0
+
+
+def test_a_start_beyond_the_first_steps_reach_of_the_travel_is_named():
+    """unreachable_start: the first step's string input must lie in the travel (at 95 %)
+    and within the speed and acceleration rows from the start, so a start at rest just
+    outside the travel is reachable within ``a_max dt^2`` and not beyond; moving toward
+    the travel it reaches further. Joint limits: the start itself must lie inside."""
+    from vitraj.model.files import load_model
+    from vitraj.optimize.constraints import unreachable_start
+
+    model = load_model(models_dir() / "marionette_arm.toml")
+    stand = load_stand(models_dir() / "stand_marionette_arm.toml")
+    dt, hi = 0.01, 0.35 + 0.95 * 1.15          # the carriage's travel ends at 1.4425 m
+    reach = 0.95 * 20.0 * dt ** 2               # 0.0019 m in the first step from rest
+    q = np.array([0.2, 0.6, hi + 0.9 * reach, 2.5])
+    assert unreachable_start(model, stand, q, dt=dt) == []
+    q[2] = hi + 1.1 * reach
+    (reason,) = unreachable_start(model, stand, q, dt=dt)
+    assert reason.startswith(f"{stand.path}: axis[0] (carriage): the start places string_x at") and "1.442" in reason
+    # moving back toward the travel at 0.15 m/s, the first step covers 1.5 mm more
+    assert unreachable_start(model, stand, q, v0=[-0.15, 0.0], dt=dt) == []
+    # continuous time: the start itself must be within the travel and the speed limit
+    assert unreachable_start(model, stand, q, v0=[-0.15, 0.0]) and not unreachable_start(
+        model, stand, np.array([0.2, 0.6, hi - 1e-3, 2.5]), v0=[-1.8, 0.0])
+    assert unreachable_start(model, stand, np.array([0.2, 0.6, 1.0, 2.5]), v0=[-1.95, 0.0])
