@@ -174,3 +174,30 @@ def test_saved_result_is_what_playback_and_the_rerun_writer_read(tmp_path):
     T = {"a": np.arange(3.0), "b": -np.arange(3.0)}
     back = tensions_of(tension_arrays(T))
     assert list(back) == ["a", "b"] and np.array_equal(back["b"], T["b"])
+
+
+def test_start_counts_from_the_animations_first_key(tmp_path):
+    """``start`` is seconds into the animation, as --start's help says: an animation keyed
+    from 2 s to 3 s started 0.5 s in reads its value at 2.5 s (it used to read the absolute
+    time 0.5 s, outside the keys, while a start of 0 meant its first key)."""
+    import textwrap
+
+    from vitraj.model.files import load_model, models_dir
+
+    anim = tmp_path / "late.anim.toml"
+    anim.write_text(textwrap.dedent("""
+        version = 1
+        name = "late"
+        interpolation = "linear"
+        [channels.shoulder]
+        keys = [ { time = 2.0, value = 0.2 }, { time = 3.0, value = 1.2 } ]
+        [channels.elbow]
+        keys = [ { time = 2.0, value = 0.6 }, { time = 3.0, value = 0.6 } ]
+    """))
+    model = load_model(models_dir() / "marionette_arm.toml")
+    mapping = models_dir() / "waving_arm.map.toml"
+    later = vitraj.Desired.from_animation(anim, mapping, model, 0.01, duration=0.5, start=0.5)
+    first = vitraj.Desired.from_animation(anim, mapping, model, 0.01, duration=0.5)
+    shoulder = list(model.config_names).index("shoulder")
+    assert first.q[0, shoulder] == pytest.approx(0.2) and later.q[0, shoulder] == pytest.approx(0.7)
+    assert later.q[-1, shoulder] == pytest.approx(1.2)

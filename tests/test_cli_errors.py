@@ -82,6 +82,10 @@ OPTIONS = [
     (["simulate", "--q0", "a,b,c,d"], "--q0"),
     (["simulate", "--duration", "0.001"], "shorter than one step"),
     (["optimize", "--unknown-flag"], "unrecognized"),
+    (["optimize", "--animation", str(MODELS / "wave_skeleton.bvh")], "needs --retarget FILE"),
+    (["simulate", "--duration", "1e12"], "more than a run takes"),
+    (["simulate", "--dt", "0.6", "--duration", "1"], "not a whole number of steps"),
+    (["optimize", "--dt", "1e-9", "--duration", "0.5"], "more than a run takes"),
 ]
 
 
@@ -178,6 +182,48 @@ def test_empty_file_flags_are_named(tmp_path, capsys, flag):
     code, err = _run(["optimize", flag, "", "--out", tmp_path / "out", "-q"], capsys)
     assert code == 2
     _assert_one_line(err, f"{flag}: must name a file, got an empty string")
+
+
+def test_numbers_too_large_and_runs_too_long_are_refused(tmp_path, capsys):
+    """A mapping weight of 1e18 (it crashed the Riccati recursion) and an animation whose
+    keys span 1e9 s (the run would have allocated 745 GiB): one line each, exit 2."""
+    mapping = tmp_path / "heavy.map.toml"
+    mapping.write_text((MODELS / "waving_arm.map.toml").read_text().replace("weight = 100.0", "weight = 1e18", 1))
+    assert "1e18" in mapping.read_text()
+    code, err = _run(["optimize", "--mapping", mapping, "--out", tmp_path / "out", "-q"], capsys)
+    assert code == 2
+    _assert_one_line(err, "heavy.map.toml", "must be at most 1e+12 in size")
+    anim = tmp_path / "long.anim.toml"
+    anim.write_text(textwrap.dedent("""
+        version = 1
+        name = "long"
+        [channels.shoulder]
+        keys = [ { time = 0.0, value = 0.2 }, { time = 1e9, value = 0.3 } ]
+        [channels.elbow]
+        keys = [ { time = 0.0, value = 0.6 }, { time = 1e9, value = 0.5 } ]
+    """))
+    code, err = _run(["optimize", "--animation", anim, "--out", tmp_path / "out", "-q"], capsys)
+    assert code == 2
+    _assert_one_line(err, "long.anim.toml", "more than a run takes")
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_retarget_flag_decides_how_the_file_is_read(tmp_path, capsys):
+    """--retarget reads a retarget file and --mapping a mapping file, whatever their
+    names (the file name used to decide: a retarget file not named *.retarget.toml was
+    read as a mapping, and a mapping given to --retarget ran as one)."""
+    named = tmp_path / "arm.toml"
+    named.write_text((MODELS / "waving_arm.map.toml").read_text())
+    code, err = _run(["optimize", "--animation", MODELS / "wave_skeleton.bvh", "--retarget", named,
+                      "--out", tmp_path / "out", "-q"], capsys)
+    assert code == 2
+    _assert_one_line(err, "arm.toml", "unknown key")
+    retarget = tmp_path / "walk.toml"
+    retarget.write_text((MODELS / "walk_marionette3d.retarget.toml").read_text())
+    code, err = _run(["optimize", MODELS / "marionette3d.toml", "--animation", MODELS / "wave_skeleton.bvh",
+                      "--mapping", retarget, "--out", tmp_path / "out", "-q"], capsys)
+    assert code == 2
+    _assert_one_line(err, "walk.toml", "unknown key")
 
 
 def test_singular_initial_pose_is_named(tmp_path, capsys):

@@ -30,6 +30,7 @@ The result layout (``result.npz`` keys, ``result.json``) is owned by
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -138,7 +139,8 @@ class Desired(DesiredTrajectory):
         duration : float, optional
             Length [s], a whole number of steps; default: the rest of the animation.
         start : float, optional
-            Animation time [s] at ``t = 0``; default: its start.
+            Seconds into the animation (from its first key) at ``t = 0``; default: its
+            start.
 
         Returns
         -------
@@ -166,10 +168,13 @@ def _is_retarget(path: Path) -> bool:
     return path.name.lower().endswith(".retarget.toml")
 
 
-def _desired_from_files(model, anim_path: Path, map_path: Path, dt, duration=None, start=None, say=None):
+def _desired_from_files(model, anim_path: Path, map_path: Path, dt, duration=None, start=None, say=None,
+                        is_retarget=None):
     """``(desired, retargeted)``: the desired trajectory of ``model`` from an animation
-    and a mapping or retarget file (``retargeted``: the
-    :class:`~vitraj.animation.retarget.RetargetResult`, or None)."""
+    and a mapping or retarget file (``is_retarget``: which one, as the problem's key
+    says; None: by the file name), ``start`` seconds into the animation (from its first
+    key; None or 0: its start). ``retargeted``: the
+    :class:`~vitraj.animation.retarget.RetargetResult`, or None."""
     from .animation import load_mapping, read_animation, read_bvh
     from .animation.errors import AnimationFileError
     from .animation.mapping import desired_trajectory
@@ -177,7 +182,7 @@ def _desired_from_files(model, anim_path: Path, map_path: Path, dt, duration=Non
     from .model.model import ModelError
 
     try:
-        if _is_retarget(map_path):
+        if _is_retarget(map_path) if is_retarget is None else is_retarget:
             if anim_path.suffix.lower() != ".bvh":
                 raise AnimationFileError(map_path, "retargeting needs a BVH clip as the animation")
             spec = load_retarget(map_path)
@@ -190,7 +195,8 @@ def _desired_from_files(model, anim_path: Path, map_path: Path, dt, duration=Non
             return out.desired, out
         mapping = load_mapping(map_path)
         anim = read_animation(anim_path, translation=mapping.translation)
-        return desired_trajectory(anim, mapping, model, dt, duration=duration, start=start), None
+        at = None if not start else float(anim.start_time) + float(start)  # seconds into it: from its first key
+        return desired_trajectory(anim, mapping, model, dt, duration=duration, start=at), None
     except (AnimationFileError, ModelError):
         raise
     except ValueError as exc:  # e.g. a duration that is not a whole number of steps
@@ -323,6 +329,27 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
     return _execute(model, Desired._of(desired), settings, observers=observers, say=say)
 
 
+#: bytes a discrete run holds at its peak per step and per squared state dimension
+#: (measured: about 75 on the marionette arm's default run, 800 steps of 8 states)
+BYTES_PER_STEP_AND_STATE2 = 640
+
+
+def run_memory(model, steps: int) -> float:
+    """An estimate of the memory [bytes] an optimization of ``steps`` steps of ``model``
+    holds at its peak (:data:`BYTES_PER_STEP_AND_STATE2` times the squared discrete
+    state dimension ``nq + nd + nk``, per step)."""
+    nx = model.nq + len(model.dynamic_names) + len(model.kinematic_names)
+    return float(steps) * nx * nx * BYTES_PER_STEP_AND_STATE2
+
+
+def physical_memory() -> float | None:
+    """This machine's physical memory [bytes] (None where the system does not say)."""
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE")) * float(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
 def _stand_of(model, value):
     """``(Stand or None, path or None)`` of a resolved ``constraints.stand``."""
     if value in (None, "none"):
@@ -370,6 +397,11 @@ def _execute(model, desired, settings, *, observers=(), say=None, model_path=Non
     if desired.N < 2:
         raise err("animation.duration", f"the desired trajectory has {desired.N} step(s) of {dt} s; at least 2 are "
                   "needed (a longer duration or a smaller dt)")
+    need, have = run_memory(model, desired.N), physical_memory()
+    if have and need > 0.8 * have:
+        raise err("animation.duration", f"{desired.N} steps of {dt:g} s of {model.name} would need about "
+                  f"{need / 2**30:.0f} GiB, more than this machine's {have / 2**30:.0f} GiB: a shorter duration "
+                  "or a larger dt")
     prepare_kernels(model, method, say)
     held = None
     if settings["initial"]["pose"] == "hold" and q0 is None:
@@ -453,7 +485,7 @@ def run(problem, *, observers=(), say=None) -> Result:
         model.kernels().level(2, progress=(lambda msg: say(f"  {model.name} kernels, {msg}")) if say else None)
     duration = None if a["duration"] == "all" else a["duration"]
     desired, retargeted = _desired_from_files(model, anim_path, map_path, d["dt"], duration, a["start"] or None,
-                                              say=say)
+                                              say=say, is_retarget=bool(a["retarget"]))
     desired = Desired._of(desired)
     if say:
         say(f"desired trajectory: {desired.N} steps of {d['dt']} s from {anim_path.name} via {map_path.name}")
@@ -504,7 +536,7 @@ def replay_cost(result, factor: int = 10) -> dict:
     if problem is not None:
         a = problem["animation"]
         fine, _ = _desired_from_files(model, Path(a["file"]), Path(a["retarget"] or a["mapping"]), fine_dt,
-                                      desired.N * dt, a["start"] or None)
+                                      desired.N * dt, a["start"] or None, is_retarget=bool(a["retarget"]))
         if result.meta.get("hold"):  # the held start replaced the free configurations
             fine = Desired._of(fine)
             keep = ~np.asarray(desired.mapped)

@@ -122,12 +122,20 @@ def cmd_simulate(args):
             raise UsageError(f"--q0 needs {m.nq} finite values ({', '.join(m.config_names)}); got {args.q0!r}")
     elif m.name == "marionette_arm":
         q0 = np.array([0.5, 0.3, 0.0, 0.0])  # arm raised a little; strings made taut below
-    _kernels_ready(args, m, (2,))
-    vi = MidpointVI(m, args.dt)
-    q0 = consistent_pose(m, q0)
+    from .animation.resample import MAX_STEPS
+
     steps = int(round(args.duration / args.dt))
     if steps < 1:
         raise UsageError(f"--duration {args.duration} s is shorter than one step of --dt {args.dt} s")
+    if steps > MAX_STEPS:
+        raise UsageError(f"--duration {args.duration:g} s is {steps:.3g} steps of --dt {args.dt:g} s, more than a run "
+                         f"takes ({MAX_STEPS:.0e})")
+    if abs(steps * args.dt - args.duration) > 1e-9 * max(1.0, args.duration):
+        raise UsageError(f"--duration {args.duration:g} s is not a whole number of steps of --dt {args.dt:g} s "
+                         f"({args.duration / args.dt:.4g}); e.g. {steps * args.dt:g} s")
+    _kernels_ready(args, m, (2,))
+    vi = MidpointVI(m, args.dt)
+    q0 = consistent_pose(m, q0)
     t1 = time.perf_counter()
     tr = vi.simulate(q0, steps)
     wall = time.perf_counter() - t1
@@ -188,6 +196,10 @@ def optimize_problem(args):
             raise UsageError("--follow needs a string-held start (--hold N)")
         values["initial.follow"], labels["initial.follow"] = True, "--follow"
     # options that do not go together, named by their flags
+    if (args.animation and Path(args.animation).suffix.lower() == ".bvh" and not (args.mapping or args.retarget)
+            and not args.problem):
+        raise UsageError("--animation CLIP.bvh needs --retarget FILE (the clip's segment directions onto the model, "
+                         "docs/motion-capture.md) or --mapping FILE (its channels onto configurations)")
     if args.retarget and args.mapping:
         raise UsageError("--retarget replaces --mapping: give one of them")
     anim = args.animation or base["animation.file"]
@@ -428,10 +440,11 @@ def build_parser():
     common(s)
     s = sub.add_parser("simulate", help="simulate a model with its kinematic inputs held")
     s.add_argument("model", nargs="?", help="model file (default: models/marionette_arm.toml)")
-    s.add_argument("--dt", type=positive_seconds, default=0.01)
-    s.add_argument("--duration", type=positive_seconds, default=8.0)
+    s.add_argument("--dt", type=positive_seconds, default=0.01, help="time step in s (default 0.01)")
+    s.add_argument("--duration", type=positive_seconds, default=8.0,
+                   help="seconds to simulate, a whole number of steps (default 8)")
     s.add_argument("--q0", help="comma-separated initial configuration")
-    s.add_argument("--out", default="out/simulate")
+    s.add_argument("--out", default="out/simulate", help="output directory (default out/simulate)")
     common(s)
     s = sub.add_parser("inspect", help="list a model's configurations, inputs and constraints, "
                                        "or a BVH clip's joints, channels and frames")
@@ -477,7 +490,7 @@ def main(argv=None):
             SingularPoseError, UnsafeCacheError, FileNotFoundError, *bad_input) as exc:
         print(f"vitraj {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except (ConvergenceError, *failed) as exc:
+    except (ConvergenceError, np.linalg.LinAlgError, *failed) as exc:  # a run that failed numerically
         print(f"vitraj {args.command}: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -10,6 +10,9 @@ from .errors import AnimationFileError
 _MISSING = object()
 #: Values of the ``translation`` key of mapping and retarget files (BVH conventions).
 TRANSLATION_CHOICES = ("auto", "add", "replace")
+#: the largest size of a number in these files (as vitraj.model.model.MAX_MAGNITUDE for
+#: model files): beyond it a value is a typo, and the solvers lose every digit of the rest
+MAX_MAGNITUDE = 1e12
 
 
 def read_toml_file(path) -> dict:
@@ -72,6 +75,8 @@ class Checker:
         x = float(value)
         if not math.isfinite(x):
             raise self.error(where, f"expected a finite number, got {describe(value)}")
+        if abs(x) > MAX_MAGNITUDE:
+            raise self.error(where, f"must be at most {MAX_MAGNITUDE:g} in size, got {describe(value)}")
         if nonneg and x < 0:
             raise self.error(where, f"must be >= 0, got {describe(value)}")
         if nonzero and x == 0:

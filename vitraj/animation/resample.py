@@ -239,6 +239,11 @@ def time_grid(dt: float, duration: float) -> np.ndarray:
     return np.arange(n + 1) * dt
 
 
+#: the most steps a run's grid may have (a run of 10^7 steps would need gigabytes for the
+#: desired trajectory alone, and far more in the optimizer; docs/file-formats.md)
+MAX_STEPS = 10_000_000
+
+
 def check_span(animation: Animation, dt: float, duration: float | None = None, *,
                start: float | None = None, time_scale: float = 1.0, source=None) -> tuple:
     """Check that an animation covers a run's span; the grid and the times it reads.
@@ -303,11 +308,17 @@ def check_span(animation: Animation, dt: float, duration: float | None = None, *
         if n < 1:
             raise fail(f"the animation from {t_start:g} s to its end at {t1:g} s is shorter "
                        f"than one step of {dt:g} s")
+        if n > MAX_STEPS:
+            raise fail(f"the animation from {t_start:g} s to its end at {t1:g} s is {n:.3g} steps of {dt:g} s, "
+                       f"more than a run takes ({MAX_STEPS:.0e}): give a duration, or a larger dt")
         tau = np.arange(n + 1) * dt
     else:
         if not (np.isfinite(duration) and duration > 0):
             raise fail(f"the run's duration must be > 0 s, got {duration:g}")
         end = t_start + duration / time_scale
+        if duration / dt > MAX_STEPS:
+            raise fail(f"a run of {duration:g} s is {duration / dt:.3g} steps of {dt:g} s, more than a run takes "
+                       f"({MAX_STEPS:.0e}): a shorter duration or a larger dt")
         if end > t1 + eps:
             raise fail(f"the run (start {t_start:g} s, duration {duration:g} s"
                        + (f", time scale {time_scale:g}" if time_scale != 1 else "")
