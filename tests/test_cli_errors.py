@@ -86,6 +86,10 @@ OPTIONS = [
     (["simulate", "--duration", "1e12"], "more than a run takes"),
     (["simulate", "--dt", "0.6", "--duration", "1"], "not a whole number of steps"),
     (["optimize", "--dt", "1e-9", "--duration", "0.5"], "more than a run takes"),
+    # a span the animation does not cover names the flag that asked for it, not the file
+    (["optimize", "--duration", "0.505"], "--duration: duration 0.505 s is not a whole number of steps"),
+    (["optimize", "--start", "100"], "--start: start 100 s is outside the animation"),
+    (["optimize", "--duration", "100"], "--duration: the run (start 0 s, duration 100 s) ends at 100 s"),
 ]
 
 

@@ -223,7 +223,8 @@ def test_a_case_that_raises_is_recorded_and_the_others_finish(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["sweep", str(path), "--out", str(out), "--workers", "2"]) == 1
     captured = capsys.readouterr()
-    assert "case duration=9.0 failed: AnimationFileError" in captured.out
+    # the case's own value is named (the span it asks of the animation), not the animation file
+    assert "case duration=9.0 failed: ProblemFileError: duration=9.0: animation.duration: the run" in captured.out
     assert captured.err.strip() == f"vitraj sweep: error: 1 of 3 cases failed (results.csv: error; {out / 'failed'})"
     rows = table(out)
     assert [r["status"] for r in rows] == ["ok", "failed", "ok"]

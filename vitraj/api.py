@@ -484,9 +484,17 @@ def run(problem, *, observers=(), say=None) -> Result:
     if a["retarget"]:
         model.kernels().level(2, progress=(lambda msg: say(f"  {model.name} kernels, {msg}")) if say else None)
     duration = None if a["duration"] == "all" else a["duration"]
-    desired, retargeted = _desired_from_files(model, anim_path, map_path, d["dt"], duration, a["start"] or None,
-                                              say=say, is_retarget=bool(a["retarget"]))
+    from .animation.errors import AnimationFileError, SpanError
+
+    try:
+        desired, retargeted = _desired_from_files(model, anim_path, map_path, d["dt"], duration, a["start"] or None,
+                                                  say=say, is_retarget=bool(a["retarget"]))
+    except SpanError as exc:  # the span asked of the animation: name what asked it (a key, a flag)
+        raise problem.error(exc.problem_key, f"{exc.reason} ({anim_path.name})") from None
     desired = Desired._of(desired)
+    if desired.N < 2 and duration is None:  # the whole animation is too short: the animation's fault
+        raise AnimationFileError(anim_path, f"the animation gives {desired.N} step(s) of {d['dt']:g} s; a run needs "
+                                 "at least 2 (a longer animation or a smaller dt)")
     if say:
         say(f"desired trajectory: {desired.N} steps of {d['dt']} s from {anim_path.name} via {map_path.name}")
     result = _execute(model, desired, d, observers=observers, say=say, model_path=model_path, problem=problem)

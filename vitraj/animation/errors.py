@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["AnimationFileError"]
+__all__ = ["AnimationFileError", "SpanError"]
 
 
 class AnimationFileError(ValueError):
@@ -42,3 +42,16 @@ class AnimationFileError(ValueError):
         if key:
             where += f": {key}"
         super().__init__(f"{where}: {reason}")
+
+
+class SpanError(AnimationFileError):
+    """The span a run asks of an animation (its start, duration or step) that the
+    animation does not cover, or that is not a whole number of steps:
+    :class:`AnimationFileError` of the animation file, with ``problem_key`` the problem
+    key whose value is at fault (``animation.duration``, ``animation.start``, ``dt``),
+    so that a run of a problem can name that key (or the flag that set it) instead.
+    """
+
+    def __init__(self, path, reason: str, *, problem_key: str):
+        super().__init__(path, reason)
+        self.problem_key = problem_key

@@ -280,15 +280,16 @@ def check_span(animation: Animation, dt: float, duration: float | None = None, *
         Naming the file and the reason, e.g. ``walk.bvh: the run (start 0 s,
         duration 5 s) ends at 5 s, past the clip's end at 2.858 s``.
     """
-    from .errors import AnimationFileError
+    from .errors import AnimationFileError, SpanError
 
     src_name = source if source is not None else getattr(animation, "source", None)
 
-    def fail(reason):
-        return AnimationFileError(src_name, reason)
+    def fail(reason, key=None):
+        """The animation file's error; with ``key`` the problem key at fault (a SpanError)."""
+        return AnimationFileError(src_name, reason) if key is None else SpanError(src_name, reason, problem_key=key)
 
     if not (np.isfinite(dt) and dt > 0):
-        raise fail(f"dt must be a positive number, got {dt!r}")
+        raise fail(f"dt must be a positive number, got {dt!r}", "dt")
     if not (np.isfinite(time_scale) and time_scale > 0):
         raise fail(f"time_scale must be a positive number, got {time_scale!r}")
     t0, t1 = float(animation.start_time), float(animation.end_time)
@@ -302,7 +303,7 @@ def check_span(animation: Animation, dt: float, duration: float | None = None, *
                    "least: key the pose again at the time it should be held until")
     if not np.isfinite(t_start) or t_start < t0 - eps or t_start >= t1 - eps:
         raise fail(f"start {t_start:g} s is outside the animation ({t0:g} s to {t1:g} s; "
-                   f"a run needs at least one step before its end)")
+                   f"a run needs at least one step before its end)", "animation.start")
     if duration is None:
         n = int(np.floor((t1 - t_start) * time_scale / dt + 1e-6))
         if n < 1:
@@ -314,19 +315,19 @@ def check_span(animation: Animation, dt: float, duration: float | None = None, *
         tau = np.arange(n + 1) * dt
     else:
         if not (np.isfinite(duration) and duration > 0):
-            raise fail(f"the run's duration must be > 0 s, got {duration:g}")
+            raise fail(f"the run's duration must be > 0 s, got {duration:g}", "animation.duration")
         end = t_start + duration / time_scale
         if duration / dt > MAX_STEPS:
             raise fail(f"a run of {duration:g} s is {duration / dt:.3g} steps of {dt:g} s, more than a run takes "
-                       f"({MAX_STEPS:.0e}): a shorter duration or a larger dt")
+                       f"({MAX_STEPS:.0e}): a shorter duration or a larger dt", "animation.duration")
         if end > t1 + eps:
             raise fail(f"the run (start {t_start:g} s, duration {duration:g} s"
                        + (f", time scale {time_scale:g}" if time_scale != 1 else "")
-                       + f") ends at {end:g} s, past the animation's end at {t1:g} s")
+                       + f") ends at {end:g} s, past the animation's end at {t1:g} s", "animation.duration")
         try:
             tau = time_grid(dt, duration)
         except ValueError as exc:
-            raise fail(str(exc)) from None
+            raise fail(str(exc), "animation.duration") from None
     return tau, t_start + tau / time_scale
 
 
