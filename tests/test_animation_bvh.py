@@ -282,3 +282,18 @@ def test_tolerant_layout_crlf_tabs_braces_and_names():
     assert parse_bvh(format_bvh(b)) == b
     with pytest.raises(AnimationFileError, match=r"^<string>:10: frame 0 has 2 values"):
         parse_bvh(text.replace("90\r\n\r\n-90", "90 1\r\n\r\n-90"))
+
+
+def test_byte_order_mark_and_latin1_text(tmp_path):
+    """A byte-order mark (Windows editors) is dropped, and a Latin-1 file (older
+    exporters) keeps its joint names: both read as the UTF-8 text does (the mark used to
+    fail on 'HIERARCHY', and Latin-1 names came out as replacement characters)."""
+    ref = parse_bvh(SAMPLE)
+    bom = tmp_path / "bom.bvh"
+    bom.write_bytes(b"\xef\xbb\xbf" + SAMPLE.encode())
+    got = read_bvh(bom)
+    assert [j.name for j in got.joints] == [j.name for j in ref.joints]
+    np.testing.assert_array_equal(got.frames, ref.frames)
+    latin = tmp_path / "latin1.bvh"
+    latin.write_bytes(SAMPLE.replace("Chest", "Obér").encode("latin-1"))
+    assert [j.name for j in read_bvh(latin).joints][1] == "Obér"

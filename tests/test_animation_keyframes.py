@@ -351,3 +351,18 @@ def test_duplicate_channel_in_code_is_an_error():
     ch = Channel("x", [Keyframe(0.0, 0.0)])
     with pytest.raises(AnimationFileError, match="duplicate channel 'x'"):
         KeyframeAnimation([ch, ch])
+
+
+def test_a_byte_order_mark_is_dropped(tmp_path):
+    """Some Windows editors start UTF-8 files with a byte-order mark; it used to be an
+    'Invalid statement' at line 1 (every TOML file goes through vitraj.tomlfile)."""
+    from vitraj.animation import read_animation
+
+    src = Path(__file__).resolve().parents[1] / "models" / "waving_arm.anim.toml"
+    bom = tmp_path / "bom.anim.toml"
+    bom.write_bytes(b"\xef\xbb\xbf" + src.read_bytes())
+    from vitraj.animation import resample
+
+    a, b = resample(read_animation(src), 0.05), resample(read_animation(bom), 0.05)
+    assert a.channel_names == b.channel_names
+    np.testing.assert_array_equal(a.values, b.values)

@@ -56,7 +56,7 @@ def read_toml(path) -> tuple[str, dict]:
     except OSError as exc:
         raise TomlFileError(path, f"cannot read the file: {exc.strerror or exc}") from None
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # a byte-order mark (some Windows editors write one) is dropped
     except UnicodeDecodeError as exc:
         line = raw[:exc.start].count(b"\n") + 1
         raise TomlFileError(path, f"the file is not valid UTF-8 text ({exc.reason})", line) from None

@@ -921,7 +921,7 @@ def parse_bvh(text: str, source: str | None = None, translation: str = "auto") -
 
 
 def read_bvh(path, translation: str = "auto") -> BVH:
-    """Read a BVH file.
+    """Read a BVH file: UTF-8 text (a byte-order mark is dropped), else Latin-1.
 
     Parameters
     ----------
@@ -939,7 +939,11 @@ def read_bvh(path, translation: str = "auto") -> BVH:
         For malformed content, naming the file, line and reason.
     """
     path = Path(path)
-    text = path.read_text(encoding="utf-8", errors="replace")
+    raw = path.read_bytes()
+    try:  # UTF-8 (a byte-order mark dropped), else Latin-1, which older exporters write
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        text = raw.decode("latin-1")
     return parse_bvh(text, source=str(path), translation=translation)
 
 
