@@ -304,3 +304,19 @@ def test_spans_outside_the_clip(puppet):
     one = BVH(clip.joints, clip.frame_time, clip.frames[:1])
     with pytest.raises(AnimationFileError, match="the clip has 1 frame"):
         retarget(one, wave_spec(), puppet, 0.01)
+
+
+def test_a_performer_segment_of_no_length_is_named(puppet):
+    """Two joints of the clip at the same point (a zero OFFSET) make a segment with no
+    direction: the pair is named (it used to give NaN directions and a result 83-93
+    degrees off on the arms)."""
+    import dataclasses
+
+    clip = build_wave_skeleton()
+    i = clip.joint_index("LeftForearm")
+    joints = list(clip.joints)
+    joints[i] = dataclasses.replace(joints[i], offset=np.zeros(3))
+    flat = BVH(joints, clip.frame_time, clip.frames)
+    with pytest.raises(AnimationFileError, match=r": pair\[\d+\]\.performer: joints 'LeftUpperArm' and "
+                       r"'LeftForearm' are at the same point"):
+        retarget(flat, wave_spec(), puppet, 0.01, duration=0.1)

@@ -589,6 +589,15 @@ def retarget(clip: BVH, spec: Retarget, model, dt: float, duration: float | None
         Pc, Wc = _performer_points(clip, spec.pairs, clip.frames[[spec.calibration_frame]])
         Pc = Pc[0]
         H_cal = float(_twist_angle(Wc[0, root, :3, :3], up_p))
+    # a segment between two joints at the same point has no direction to follow
+    lengths = np.linalg.norm(np.concatenate([P[:, :, 1] - P[:, :, 0], (Pc[:, 1] - Pc[:, 0])[None]]), axis=-1)
+    scale_p = max(float(np.abs(P).max()), 1e-300)
+    for i, pair in enumerate(spec.pairs):
+        if lengths[:, i].min() <= 1e-9 * scale_p:
+            of = f" of {clip.source}" if clip.source else ""
+            raise spec._err(f"pair[{i}].performer", f"joints {pair.performer[0]!r} and {pair.performer[1]!r}{of} "
+                            "are at the same point, so the segment has no direction: pair another joint (or the "
+                            "End Site) with the first")
     # the motion is taken relative to the first step: the model starts at its rest
     # position and heading (eq. (8)); H_ref is the performer's heading there
     H_ref = float(heading[0])
