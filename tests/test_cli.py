@@ -148,3 +148,25 @@ def test_a_result_that_violates_its_constraints_is_said_so(tmp_path, capsys):
     assert "violates its constraints" in captured.err
     assert main(["play", str(out), "--simulate", "--out", str(tmp_path / "play")]) == 0
     assert "result.json says the result violates its constraints" in capsys.readouterr().err
+
+
+def test_a_keyframe_channel_the_mapping_does_not_use_is_noted(tmp_path, capsys):
+    """A channel of a keyframe file that no mapping entry reads (a typo in either file
+    looks like this) is named; the run goes on."""
+    import textwrap
+
+    anim = tmp_path / "extra.anim.toml"
+    anim.write_text(textwrap.dedent("""
+        version = 1
+        name = "extra"
+        [channels.shoulder]
+        keys = [ { time = 0.0, value = 0.2 }, { time = 1.0, value = 0.4 } ]
+        [channels.elbow]
+        keys = [ { time = 0.0, value = 0.6 }, { time = 1.0, value = 0.6 } ]
+        [channels.wrist]
+        keys = [ { time = 0.0, value = 0.0 }, { time = 1.0, value = 0.1 } ]
+    """))
+    assert main(["optimize", "--animation", str(anim), "--duration", "0.5", "--max-iter", "2", "--no-figures",
+                 "--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "waving_arm.map.toml maps no channel 'wrist' of extra.anim.toml (it maps shoulder, elbow)" in out

@@ -195,6 +195,11 @@ def _desired_from_files(model, anim_path: Path, map_path: Path, dt, duration=Non
             return out.desired, out
         mapping = load_mapping(map_path)
         anim = read_animation(anim_path, translation=mapping.translation)
+        keyframed = anim_path.suffix.lower() != ".bvh"  # a clip has channels nobody maps; a keyframe file's count
+        unused = [c for c in getattr(anim, "channel_names", ()) if c not in mapping.channels] if keyframed else []
+        if say and unused:
+            say(f"note: {map_path.name} maps no channel {', '.join(map(repr, unused))} of {anim_path.name} (it maps "
+                f"{', '.join(mapping.channels)}); a channel name misspelt in either file would look like this")
         at = None if not start else float(anim.start_time) + float(start)  # seconds into it: from its first key
         return desired_trajectory(anim, mapping, model, dt, duration=duration, start=at), None
     except (AnimationFileError, ModelError):
