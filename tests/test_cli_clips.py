@@ -49,8 +49,8 @@ def test_bad_clips_and_spans_are_one_line_errors(tmp_path, capsys):
     base = ["optimize", "--no-figures", "-q", "--out", str(tmp_path / "out")]
     cases = [
         (["--duration", "0"], "argument --duration: expected a positive number of seconds, got '0'"),
-        (["--duration", "9"], "waving_arm.anim.toml: the run (start 0 s, duration 9 s) ends at 9 s, past the "
-                              "animation's end at 8 s"),
+        (["--duration", "9"], "--duration: the run (start 0 s, duration 9 s) ends at 9 s, past the "
+                              "animation's end at 8 s (waving_arm.anim.toml)"),
         (["--start", "7.5", "--duration", "1"], "ends at 8.5 s, past the animation's end at 8 s"),
         (["--start", "8"], "start 8 s is outside the animation (0 s to 8 s"),
         (["--animation", str(tmp_path / "one.bvh"), "--mapping", "models/wave_skeleton_marionette3d.map.toml",
