@@ -209,7 +209,7 @@ CASES = [
     ("no --stand, no result.json", no_stand_no_result_json,
      "no result.json next to it to name a stand; give --stand FILE"),
     ("result.json names no stand", result_json_names_no_stand,
-     "the result names no stand (optimized without --stand); give --stand FILE"),
+     "the result names no stand (optimized with no stand (--stand none)); give --stand FILE"),
     ("result.json names a missing stand", result_json_names_missing_stand,
      "stand: 'nowhere/stand_gone.toml' not found (looked at"),
     ("another model", wrong_model, "optimized for model 'bar_2p4'"),

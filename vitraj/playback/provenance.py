@@ -147,8 +147,10 @@ def resolve_stand(meta: dict | None, result_dir: Path, result_path) -> Path:
                             "give --stand FILE")
     named = meta.get("stand")
     if named is None or named == "":
-        raise MismatchError(f"{result_dir / 'result.json'}: stand: the result names no stand "
-                            "(optimized without --stand); give --stand FILE")
+        how = ("a simulation, which no stand limits" if meta.get("command") == "simulate"
+               else "optimized with no stand (--stand none)")
+        raise MismatchError(f"{result_dir / 'result.json'}: stand: the result names no stand ({how}); "
+                            "give --stand FILE")
     if not isinstance(named, str):
         raise MismatchError(f"{result_dir / 'result.json'}: stand: expected a path, got {named!r}")
     cands = stand_candidates(named, result_dir)
