@@ -335,7 +335,7 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
 
 
 #: bytes a discrete run holds at its peak per step and per squared state dimension
-#: (measured: about 75 on the marionette arm's default run, 800 steps of 8 states)
+#: (measured: about 600 on the marionette arm's default run, 800 steps of 8 states)
 BYTES_PER_STEP_AND_STATE2 = 640
 
 
