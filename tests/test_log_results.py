@@ -54,11 +54,26 @@ def test_user_file_added_to_a_result_is_kept(tmp_path):
 def test_legacy_result_without_marker_is_replaced(tmp_path):
     old = tmp_path / "r"
     old.mkdir()
-    (old / "result.json").write_text("{}")
+    (old / "result.json").write_text('{"command": "optimize", "model": "models/marionette_arm.toml"}')
     (old / "fig3_cost.png").write_bytes(b"png")
     _write(old, 5.0)
     assert json.loads((old / "result.json").read_text())["value"] == 5.0
     assert not (old / "fig3_cost.png").exists()
+
+
+@pytest.mark.parametrize("text", ["{}", '{"experiment": 3}', "[1, 2]", "not json"])
+def test_a_users_files_named_like_vitrajs_are_kept(tmp_path, text):
+    """Without vitraj's marker, a directory is an old vitraj result only if its
+    result.json says a vitraj command wrote it: a user's result.json and fig1_plot.png
+    (names vitraj also writes) were replaced."""
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "result.json").write_text(text)
+    (mine / "fig1_plot.png").write_bytes(b"my figure")
+    with pytest.raises(OutputError, match="not a vitraj result"):
+        _write(mine, 5.0)
+    assert (mine / "result.json").read_text() == text and (mine / "fig1_plot.png").read_bytes() == b"my figure"
+    assert sorted(os.listdir(mine)) == ["fig1_plot.png", "result.json"]
 
 
 @pytest.mark.parametrize("where", ["", ".", "file", "parent_of_cwd"])

@@ -113,6 +113,17 @@ class OutputError(OSError):
     """An output directory that cannot be written without losing something (or at all)."""
 
 
+def _written_by_vitraj(meta_path: Path) -> bool:
+    """Whether ``meta_path`` is a result.json vitraj wrote: a JSON object naming the
+    vitraj command that wrote it (any other file of that name is the user's, and is
+    never replaced)."""
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("command") in ("optimize", "simulate")
+
+
 def _is_vitraj_result(path: Path) -> tuple[bool, str]:
     """Whether ``path`` (an existing directory) is a vitraj result holding only the files
     vitraj wrote there; else the reason, naming the first foreign entry."""
@@ -125,9 +136,9 @@ def _is_vitraj_result(path: Path) -> tuple[bool, str]:
             ours = set(info["files"]) | {MARKER}
         except (OSError, ValueError, KeyError, TypeError):
             return False, f"its {MARKER} is unreadable"
-    else:
+    else:  # written before the marker existed: its result.json must be vitraj's own
         ours = {e for e in entries if _LEGACY_NAMES.match(e)}
-        if "result.json" not in ours:
+        if "result.json" not in ours or not _written_by_vitraj(path / "result.json"):
             return False, f"it is not a vitraj result (no {MARKER}) and holds {entries[0]!r}"
     foreign = [e for e in entries if e not in ours]
     if foreign:
@@ -511,7 +522,11 @@ class Result:
         ------
         OutputError
             ``out_dir`` holds something vitraj did not write (nothing is touched).
+        TypeError
+            ``out_dir`` is not a path.
         """
+        if not isinstance(out_dir, (str, os.PathLike)):
+            raise TypeError(f"out_dir must be a path (str or os.PathLike), got {type(out_dir).__name__} {out_dir!r}")
         mdl = model if model is not None else self.model
         if mdl is None and (figures or recording):
             from .geometry import run_model
