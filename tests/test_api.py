@@ -201,3 +201,47 @@ def test_start_counts_from_the_animations_first_key(tmp_path):
     shoulder = list(model.config_names).index("shoulder")
     assert first.q[0, shoulder] == pytest.approx(0.2) and later.q[0, shoulder] == pytest.approx(0.7)
     assert later.q[-1, shoulder] == pytest.approx(1.2)
+
+
+def test_desired_arrays_are_checked_against_the_model():
+    """from_arrays takes columns in any order of the model's names (it reorders them) and
+    refuses unknown or repeated names, non-finite values, negative weights and a
+    mapped of the wrong length, naming the argument; track refuses a Desired made some
+    other way that a run cannot use, before optimizing (review of the API: reversed
+    columns used to run silently at 60.5 instead of 1e-4, a negative weight gave a
+    negative cost, NaN configurations ran the whole optimization to a cost of nan)."""
+    from vitraj.model.files import load_model, models_dir
+
+    model = load_model(models_dir() / "marionette_arm.toml")
+    t = np.arange(51) * 0.01
+    q = np.column_stack([0.2 + 0.1 * t, 0.6 + 0 * t, 1.0 + 0 * t, 2.576 + 0 * t])
+    names = list(model.config_names)
+    same = vitraj.Desired.from_arrays(t, q, model=model)
+    flipped = vitraj.Desired.from_arrays(t, q[:, ::-1], [0.0, 0.0, 1.0, 1.0], model=model, names=names[::-1])
+    np.testing.assert_array_equal(flipped.q, same.q)
+    np.testing.assert_array_equal(flipped.weights, [1.0, 1.0, 0.0, 0.0])
+    bad = [
+        (dict(names=["a", "b", "c", "d"]), "names: .* are not the configurations of model 'marionette_arm'"),
+        (dict(names=["shoulder", "shoulder", "string_x", "string_length"]), "names a configuration twice"),
+        (dict(weights=[-1.0, 1.0, 0.0, 0.0]), r"weights\[0\] \(shoulder\): must be a finite number >= 0"),
+        (dict(weights={"shoulder": "big"}), r"weights\['shoulder'\]: expected a number"),
+        (dict(mapped=[True, True]), "mapped must have one entry per configuration"),
+        (dict(dq=np.full(q.shape, np.nan)), "dq must be finite: nan at row 0, column 'shoulder'"),
+    ]
+    for kwargs, message in bad:
+        with pytest.raises(ValueError, match=message):
+            vitraj.Desired.from_arrays(t, q, model=model, **kwargs)
+    qn = q.copy()
+    qn[10, 0] = np.nan
+    with pytest.raises(ValueError, match="q must be finite: nan at row 10, column 'shoulder'"):
+        vitraj.Desired.from_arrays(t, qn, model=model)
+    direct = dict(q=q, dq=same.dq, weights=same.weights, mapped=same.mapped, config_names=tuple(names))
+    uneven = t.copy()
+    uneven[25:] += 0.05
+    for desired, message in [(vitraj.Desired(t=uneven, **direct), r"desired.t must be k \* 0.01 s from 0"),
+                             (vitraj.Desired(t=t, **{**direct, "q": qn}), "desired.q must be finite"),
+                             (q, "desired must be a vitraj.Desired")]:
+        with pytest.raises((ValueError, TypeError), match=message):
+            vitraj.track(model, desired, max_iter=2)
+    with pytest.raises(ValueError, match="are not model 'pendulum''s configurations"):
+        vitraj.track(load_model(models_dir() / "pendulum.toml"), same, max_iter=2)

@@ -96,7 +96,25 @@ class Desired(DesiredTrajectory):
                 raise ValueError("give the model (or names) the columns of q belong to")
             names = model.config_names
         names = tuple(names)
+        if len(set(names)) != len(names):
+            raise ValueError(f"names: {names} names a configuration twice")
+        if model is not None and tuple(names) != tuple(model.config_names):
+            if sorted(names) != sorted(model.config_names):
+                raise ValueError(f"names: {list(names)} are not the configurations of model {model.name!r} "
+                                 f"({', '.join(model.config_names)})")
+            order = [names.index(n) for n in model.config_names]  # the model's order of the same columns
+            q = np.asarray(q)[:, order] if np.ndim(q) == 2 and np.shape(q)[1] == len(names) else q
+            dq = None if dq is None else (np.asarray(dq)[:, order] if np.ndim(dq) == 2 else dq)
+            ddq = None if ddq is None else (np.asarray(ddq)[:, order] if np.ndim(ddq) == 2 else ddq)
+            if mapped is not None and np.ndim(mapped) == 1 and len(mapped) == len(names):
+                mapped = np.asarray(mapped)[order]
+            if weights is not None and not isinstance(weights, dict) and np.ndim(weights) == 1 \
+                    and len(weights) == len(names):
+                weights = np.asarray(weights)[order]
+            names = tuple(model.config_names)
         t = np.asarray(t, dtype=float)
+        if np.iscomplexobj(q):
+            raise ValueError("q must be real")
         q = np.asarray(q, dtype=float)
         if t.ndim != 1 or len(t) < 3:
             raise ValueError(f"t must be a 1-D array of at least 3 times, got shape {t.shape}")
@@ -105,21 +123,32 @@ class Desired(DesiredTrajectory):
             raise ValueError("t must start at 0 and be uniformly spaced")
         if q.shape != (len(t), len(names)):
             raise ValueError(f"q must have shape ({len(t)}, {len(names)}), got {q.shape}")
+        _finite_rows("q", q, names)
         spline = CubicSpline(t, q, axis=0)
         dq = spline(t, 1) if dq is None else np.asarray(dq, dtype=float)
         ddq = spline(t, 2) if ddq is None else np.asarray(ddq, dtype=float)
+        for label, a in (("dq", dq), ("ddq", ddq)):
+            if a.shape != q.shape:
+                raise ValueError(f"{label} must have shape {q.shape}, got {a.shape}")
+            _finite_rows(label, a, names)
         kinematic = set(getattr(model, "kinematic_names", ()) or ())
         if mapped is None:
             mapped = np.array([n not in kinematic for n in names])
+        if np.shape(mapped) != (len(names),):
+            raise ValueError(f"mapped must have one entry per configuration ({len(names)}), got shape "
+                             f"{np.shape(mapped)}")
         if weights is None:
             w = np.where(np.asarray(mapped, bool), 1.0, 1e-4)
         elif isinstance(weights, dict):
             unknown = [k for k in weights if k not in names]
             if unknown:
                 raise ValueError(f"weights: no configuration {unknown[0]!r} (expected one of: {', '.join(names)})")
-            w = np.array([float(weights.get(n, 0.0)) for n in names])
+            w = np.array([_weight(weights[n], f"weights[{n!r}]") if n in weights else 0.0 for n in names])
         else:
-            w = np.asarray(weights, dtype=float)
+            if np.shape(weights) != (len(names),):
+                raise ValueError(f"weights must have one entry per configuration ({len(names)}), got shape "
+                                 f"{np.shape(weights)}")
+            w = np.array([_weight(x, f"weights[{i}] ({n})") for i, (x, n) in enumerate(zip(weights, names))])
         return cls(t=t, q=q, dq=dq, weights=w, mapped=np.asarray(mapped, bool), config_names=names, ddq=ddq)
 
     @classmethod
@@ -162,6 +191,52 @@ class Desired(DesiredTrajectory):
             return d
         return cls(t=d.t, q=d.q, dq=d.dq, weights=d.weights, mapped=d.mapped, config_names=d.config_names,
                    ddq=d.ddq, channels=d.channels)
+
+
+def _finite_rows(label, a, names):
+    """Raise ValueError naming the first non-finite entry of ``a`` (rows: steps)."""
+    bad = np.argwhere(~np.isfinite(a))
+    if bad.size:
+        k, j = bad[0]
+        raise ValueError(f"{label} must be finite: {a[k, j]} at row {k}, column {names[j]!r}")
+
+
+def _weight(x, where) -> float:
+    """A tracking weight: a finite number >= 0."""
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{where}: expected a number, got {x!r}")
+    x = float(x)
+    if not (np.isfinite(x) and x >= 0):
+        raise ValueError(f"{where}: must be a finite number >= 0, got {x!r}")
+    return x
+
+
+def check_desired(model, desired, dt=None):
+    """Check that ``desired`` is a desired trajectory of ``model`` that a run can use:
+    its configuration names are the model's (in its order), its times are ``k dt`` from
+    0, and its configurations, rates and weights are finite (weights >= 0). Raises
+    TypeError or ValueError naming what is wrong."""
+    if not isinstance(desired, DesiredTrajectory):
+        raise TypeError(f"desired must be a vitraj.Desired (Desired.from_arrays or Desired.from_animation), got "
+                        f"{type(desired).__name__}")
+    names = tuple(getattr(desired, "config_names", ()) or ())
+    if names and names != tuple(model.config_names):
+        raise ValueError(f"desired.config_names {list(names)} are not model {model.name!r}'s configurations in its "
+                         f"order ({', '.join(model.config_names)}); make it with Desired.from_arrays(..., model=model)")
+    if np.shape(desired.q)[1:] != (model.nq,):
+        raise ValueError(f"desired.q has {np.shape(desired.q)[1:]} columns; model {model.name!r} has {model.nq} "
+                         "configurations")
+    t = np.asarray(desired.t, float)
+    step = float(t[1] - t[0]) if len(t) > 1 else float("nan")
+    h = step if dt is None else float(dt)
+    if not (np.all(np.isfinite(t)) and abs(t[0]) <= 1e-12 and np.allclose(t, np.arange(len(t)) * h, rtol=0,
+                                                                          atol=1e-9 * max(1.0, abs(t[-1])))):
+        raise ValueError(f"desired.t must be k * {h:g} s from 0 (uniform, starting at 0); got {t[0]:g} .. {t[-1]:g} s")
+    for label in ("q", "dq"):
+        _finite_rows(f"desired.{label}", np.asarray(getattr(desired, label), float), model.config_names)
+    w = np.asarray(desired.weights, float)
+    if not np.all(np.isfinite(w) & (w >= 0)):
+        raise ValueError(f"desired.weights must be finite and >= 0, got {w.tolist()}")
 
 
 def _is_retarget(path: Path) -> bool:
@@ -316,6 +391,14 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
     ------
     ProblemFileError
         A bad setting (named by its problem key).
+    TypeError, ValueError
+        ``desired`` is not a desired trajectory of ``model`` a run can use
+        (:func:`check_desired`), or ``dt`` differs from its step.
+    StandFileError
+        The stand cannot play results of ``model``.
+    InfeasibleStartError
+        No trajectory from the start keeps the constraints
+        (:class:`vitraj.pipeline.InfeasibleStartError`).
     NoHeldStartError
         ``initial="hold"`` and no string-held start near the first pose.
     """
@@ -323,6 +406,7 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
         from .model.files import load_model
 
         model = load_model(model)
+    check_desired(model, desired)
     step = float(desired.t[1] - desired.t[0])
     if dt is None:
         dt = step
