@@ -144,3 +144,26 @@ def test_killed_run_leaves_old_result_and_next_run_cleans_up(tmp_path):
     assert len(leftovers) == 1 and leftovers[0].startswith(".r.partial-")
     _write(tmp_path / "r", 2.0)
     assert sorted(os.listdir(tmp_path)) == ["r"]
+
+
+def test_a_damaged_result_is_named_when_loaded(tmp_path):
+    """A truncated, emptied or corrupted result.npz and a result.json that is cut off, not
+    UTF-8 or not an object give ResultReadError naming the file (they were BadZipFile,
+    EOFError, JSONDecodeError without the file, or an AttributeError later)."""
+    from vitraj.log.results import ResultReadError, load_result
+
+    out = _write(tmp_path / "r")
+    good = (out / "result.npz").read_bytes()
+    mid = len(good) // 3  # inside the stored array: its CRC no longer matches
+    for damage in (good[: len(good) // 2], b"", good[:mid] + bytes([good[mid] ^ 0xFF]) + good[mid + 1:]):
+        (out / "result.npz").write_bytes(damage)
+        with pytest.raises(ResultReadError, match="result.npz: cannot read the result's arrays"):
+            load_result(out)
+    (out / "result.npz").write_bytes(good)
+    for text, message in (('{"value": 1', "result.json: cannot read it"), ("[1, 2]", "expected a JSON object")):
+        (out / "result.json").write_text(text)
+        with pytest.raises(ResultReadError, match=message):
+            load_result(out)
+    (out / "result.json").write_bytes(b'{"name": "caf\xe9"}')
+    with pytest.raises(ResultReadError, match="result.json: cannot read it"):
+        load_result(out)

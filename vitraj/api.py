@@ -308,10 +308,16 @@ def _settings(method, dt, weights, constraints, schedule, initial, hold, max_ite
     raw = {"method": method, "dt": dt}
     if isinstance(weights, Weights):
         weights = weights.as_dict()
+    for name, value in (("weights", weights), ("constraints", constraints), ("barrier", barrier),
+                        ("continuous", continuous)):
+        if value is not None and not isinstance(value, dict):
+            raise TypeError(f"{name} must be a dict (docs/problem-files.md, [{name}])"
+                            + (" or a vitraj.Weights" if name == "weights" else "")
+                            + f", got {type(value).__name__} {value!r}")
     raw["weights"] = dict(weights or {})
     cons = {}
     for k, v in (constraints or {}).items():
-        cons[k] = "none" if v is None else v
+        cons[k] = "none" if v is None else (str(v) if isinstance(v, Path) else v)
     raw["constraints"] = cons
     raw["initial"] = {"pose": initial, "hold": hold, "follow": follow}
     opt = {"schedule": _schedule_value(schedule), "max_iter": max_iter, "atol": atol, "rtol": rtol,
@@ -324,15 +330,34 @@ def _settings(method, dt, weights, constraints, schedule, initial, hold, max_ite
 
 
 def _schedule_value(schedule):
+    """A schedule in the problem file's form: a method name, or a list of ``method`` or
+    ``(method, count)`` entries (a count of None: for the rest of the run)."""
     if schedule is None or isinstance(schedule, str):
         return schedule
-    return [[m] if c is None else [m, c] for m, c in schedule]
+    if not isinstance(schedule, (list, tuple)):
+        raise TypeError(f"schedule must be a method name or a list of (method, count) entries, got "
+                        f"{type(schedule).__name__} {schedule!r}")
+    out = []
+    for i, entry in enumerate(schedule):
+        if isinstance(entry, str):
+            entry = (entry,)
+        if not isinstance(entry, (list, tuple)) or not 1 <= len(entry) <= 2:
+            raise TypeError(f"schedule[{i}]: expected a method name or (method, count), got {entry!r}")
+        m, c = entry[0], (entry[1] if len(entry) == 2 else None)
+        out.append([m] if c is None else [m, int(c) if isinstance(c, np.integer) else c])
+    return out
 
 
 def _validate_settings(raw: dict, source: str) -> dict:
     """Check :func:`track`'s settings as a problem's (same rules, same defaults)."""
     stand = raw["constraints"].get("stand")
     placeholder = not (stand is None or isinstance(stand, (str, Path)))
+    if placeholder:
+        from .playback.stand import Stand
+
+        if not isinstance(stand, Stand):
+            raise TypeError(f"constraints['stand'] must be a stand file's path, a vitraj Stand, 'model' or 'none'; "
+                            f"got {type(stand).__name__} {stand!r}")
     if placeholder:  # a Stand object: checked as a stand file would be
         raw["constraints"]["stand"] = "<stand>"
     full = {**raw, "model": "<model>", "animation": {"file": "<animation>", "mapping": "<mapping>"}}

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from ..tomlfile import TomlFileError, parse_toml, read_toml
 from .errors import AnimationFileError
 
@@ -70,7 +72,7 @@ class Checker:
 
     def as_number(self, value, where: str, *, nonneg: bool = False,
                   nonzero: bool = False) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
             raise self.error(where, f"expected a number, got {describe(value)}")
         x = float(value)
         if not math.isfinite(x):
@@ -121,7 +123,7 @@ class Checker:
                 self.string(data, "translation", "", default="auto", choices=TRANSLATION_CHOICES))
 
     def integer(self, value, where: str, *, nonneg: bool = False) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
             raise self.error(where, f"expected an integer, got {describe(value)}")
         if nonneg and value < 0:
             raise self.error(where, f"must be >= 0, got {describe(value)}")

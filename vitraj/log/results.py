@@ -54,8 +54,8 @@ MARKER = "vitraj-result.json"
 #: files a vitraj result written before the marker existed may hold (accepted as ours)
 _LEGACY_NAMES = re.compile(r"^(result\.npz|result\.json|recording\.rrd|fig\d+_[a-z_]+\.png)$")
 
-__all__ = ["MARKER", "ARRAYS", "META", "OutputError", "Result", "check_output_dir", "load_result", "read_run",
-           "tension_arrays", "tensions_of", "write_run"]
+__all__ = ["MARKER", "ARRAYS", "META", "OutputError", "Result", "ResultReadError", "check_output_dir", "load_result",
+           "read_run", "tension_arrays", "tensions_of", "write_run"]
 
 #: ``result.npz`` keys of an optimization result and what they hold (SI units)
 ARRAYS = {
@@ -315,13 +315,37 @@ def tensions_of(arrays) -> dict:
     return {str(n): T[:, j] for j, n in enumerate(np.asarray(arrays["tension_names"]).tolist())}
 
 
+class ResultReadError(ValueError):
+    """A result file that cannot be read (damaged, truncated, not what vitraj writes);
+    the message names the file and the reason."""
+
+
 def read_run(run_dir) -> tuple[dict, dict]:
     """``(arrays, meta)`` of a result directory: every ``result.npz`` array (loaded,
-    never pickled) and ``result.json`` (empty when missing)."""
+    never pickled) and ``result.json`` (empty when missing). A missing ``result.npz`` is
+    FileNotFoundError; a damaged one, or a ``result.json`` that is not a JSON object,
+    :class:`ResultReadError`."""
+    import zipfile
+
     d = Path(run_dir)
-    with np.load(d / "result.npz", allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    meta = json.loads((d / "result.json").read_text()) if (d / "result.json").is_file() else {}
+    npz = d / "result.npz"
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError) as exc:
+        raise ResultReadError(f"{npz}: cannot read the result's arrays ({type(exc).__name__}: {exc}); "
+                              "the file is damaged or not one vitraj wrote") from None
+    meta_path = d / "result.json"
+    if not meta_path.is_file():
+        return arrays, {}
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (ValueError, OSError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise ResultReadError(f"{meta_path}: cannot read it ({exc})") from None
+    if not isinstance(meta, dict):
+        raise ResultReadError(f"{meta_path}: expected a JSON object, got a {type(meta).__name__}")
     return arrays, meta
 
 
@@ -474,7 +498,8 @@ class Result:
 
     @property
     def tensions(self) -> dict:
-        """``{string: (N,) tensions [N]}``."""
+        """``{string: tensions [N]}``: (N,) of a discrete result (the step-averaged
+        tension of each step), (N+1,) of a continuous one (at its sample times)."""
         return tensions_of(self.arrays)
 
     @property
@@ -567,6 +592,8 @@ def load_result(path) -> Result:
     ------
     FileNotFoundError
         The directory has no ``result.npz``.
+    ResultReadError
+        ``result.npz`` or ``result.json`` is damaged (naming the file).
     """
     d = Path(path)
     if d.is_file():
