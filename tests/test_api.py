@@ -245,3 +245,27 @@ def test_desired_arrays_are_checked_against_the_model():
             vitraj.track(model, desired, max_iter=2)
     with pytest.raises(ValueError, match="are not model 'pendulum''s configurations"):
         vitraj.track(load_model(models_dir() / "pendulum.toml"), same, max_iter=2)
+
+
+def test_track_arguments_of_the_wrong_kind_are_named():
+    """Arguments that are not what track takes raise TypeError naming them; the problem
+    file's list forms of a schedule, a pathlib stand and numpy numbers are accepted."""
+    from pathlib import Path
+
+    from vitraj.model.files import load_model, models_dir
+
+    model = load_model(models_dir() / "marionette_arm.toml")
+    t = np.arange(51) * 0.01
+    q = np.column_stack([0.2 + 0.1 * t, 0.6 + 0 * t, 1.0 + 0 * t, 2.576 + 0 * t])
+    desired = vitraj.Desired.from_arrays(t, q, model=model)
+    for kwargs, message in [(dict(weights=0.2), "weights must be a dict"),
+                            (dict(constraints="none"), "constraints must be a dict"),
+                            (dict(schedule=3), "schedule must be a method name or a list"),
+                            (dict(constraints={"stand": 3}), r"constraints\['stand'\] must be a stand file's path")]:
+        with pytest.raises(TypeError, match=message):
+            vitraj.track(model, desired, max_iter=2, **kwargs)
+    for kwargs in (dict(schedule=[("steepest", 1), "newton"]), dict(schedule=[("steepest", 1), ("newton",)]),
+                   dict(constraints={"stand": Path(models_dir() / "stand_marionette_arm.toml"),
+                                     "min_tension": np.float32(0.3)}, max_iter=np.int64(2))):
+        kwargs = {"max_iter": 2, **kwargs}
+        assert vitraj.track(model, desired, **kwargs).meta["iterations"] <= 2
