@@ -117,7 +117,9 @@ class Schedule:
     """Which descent method to use at each iteration.
 
     ``Schedule([("steepest", 4), ("newton", None)])``: steepest for iterations 0-3,
-    then Newton. A plain string means that method throughout.
+    then Newton. A plain string means that method throughout. Once every count is used
+    up the last entry's method goes on (its own count does not stop the run: the
+    optimizer's ``max_iter`` does).
     """
 
     def __init__(self, spec):
