@@ -167,3 +167,16 @@ def test_a_damaged_result_is_named_when_loaded(tmp_path):
     (out / "result.json").write_bytes(b'{"name": "caf\xe9"}')
     with pytest.raises(ResultReadError, match="result.json: cannot read it"):
         load_result(out)
+
+
+
+@pytest.mark.parametrize("key,value", [("converged", "no"), ("final_cost", "cheap"), ("iterations", 2.5),
+                                       ("dt", True), ("model", 5)])
+def test_an_edited_result_field_is_named(tmp_path, key, value):
+    """A result.json field Result reads, edited to another type, is named when loaded
+    ("converged": "no" used to read as converged, "final_cost": "cheap" as the cost)."""
+    from vitraj.log.results import ResultReadError, load_result
+
+    out = write_run(tmp_path / "r", {"x": np.zeros(3)}, {"command": "optimize", key: value})
+    with pytest.raises(ResultReadError, match=f"result.json: {key}: expected"):
+        load_result(out)

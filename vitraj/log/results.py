@@ -346,7 +346,18 @@ def read_run(run_dir) -> tuple[dict, dict]:
         raise ResultReadError(f"{meta_path}: cannot read it ({exc})") from None
     if not isinstance(meta, dict):
         raise ResultReadError(f"{meta_path}: expected a JSON object, got a {type(meta).__name__}")
+    for key, kinds, what in _META_TYPES:  # the fields Result reads: an edited one is named, not misread
+        if key in meta and meta[key] is not None and (not isinstance(meta[key], kinds)
+                                                      or (bool not in kinds and isinstance(meta[key], bool))):
+            raise ResultReadError(f"{meta_path}: {key}: expected {what}, got {meta[key]!r}")
     return arrays, meta
+
+
+#: result.json fields :class:`Result` reads, with their JSON types (null allowed: a
+#: non-finite number is written as null)
+_META_TYPES = (("converged", (bool,), "true or false"), ("iterations", (int,), "a whole number"),
+               ("final_cost", (int, float), "a number"), ("initial_cost", (int, float), "a number"),
+               ("dt", (int, float), "a number"), ("model", (str,), "the model file's path"))
 
 
 def constraints_meta(run, min_tension, stand) -> dict:
