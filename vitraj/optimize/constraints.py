@@ -41,7 +41,7 @@ import numpy as np
 from ..dynamics.strings import string_rows
 
 __all__ = ["DEFAULT_MIN_TENSION", "TensionLimit", "LinearLimits", "ReachLimit", "ConfigurationLimits",
-           "stand_limits", "configuration_limits", "chain_reach", "reach_limits", "unreachable_start"]
+           "axis_limits", "stand_limits", "configuration_limits", "chain_reach", "reach_limits", "unreachable_start"]
 
 #: default floor on every string's tension [N]: strings only pull. The floor bounds the
 #: tension averaged over each step; 0.5 N leaves room for its variation within a 10 ms step,
@@ -449,6 +449,15 @@ class ConfigurationLimits:
         return {"Zf": Zf}
 
 
+def axis_limits(ax, margin=0.95) -> tuple:
+    """``(low, high, v_max, a_max)`` of a stand axis as the optimizer keeps it: its
+    position range shrunk about its centre to ``margin`` of its width, and ``margin`` of
+    its speed and acceleration maxima (the room the playback preflight's resampling
+    needs; m, m/s, m/s^2)."""
+    centre, half = 0.5 * (ax.position_min + ax.position_max), 0.5 * (ax.position_max - ax.position_min)
+    return centre - margin * half, centre + margin * half, margin * ax.velocity_max, margin * ax.acceleration_max
+
+
 def stand_limits(system, stand, margin=0.95) -> LinearLimits:
     """The limits of a stand's axes (:class:`vitraj.playback.stand.Stand`) on the
     kinematic configurations they drive, as :class:`LinearLimits`: for axis ``j``
@@ -475,9 +484,8 @@ def stand_limits(system, stand, margin=0.95) -> LinearLimits:
             raise ValueError(f"stand {stand.name!r}: axis {ax.name!r} drives {ax.drives!r}, which is not a "
                              f"kinematic configuration of {system.model.name!r} ({', '.join(kin)})")
         j = kin.index(ax.drives)
-        centre, half = 0.5 * (ax.position_min + ax.position_max), 0.5 * (ax.position_max - ax.position_min)
-        row(j, 0.0, 0.0, 1.0, centre - margin * half, centre + margin * half, 2 * half, f"{ax.drives} position")
-        vmax, amax = margin * ax.velocity_max, margin * ax.acceleration_max
+        low, high, vmax, amax = axis_limits(ax, margin)
+        row(j, 0.0, 0.0, 1.0, low, high, ax.position_max - ax.position_min, f"{ax.drives} position")
         row(j, -1.0 / dt, 0.0, 1.0 / dt, -vmax, vmax, ax.velocity_max, f"{ax.drives} velocity")
         row(j, -1.0 / dt ** 2, -1.0 / dt, 1.0 / dt ** 2, -amax, amax, ax.acceleration_max,
             f"{ax.drives} acceleration")
@@ -505,9 +513,7 @@ def unreachable_start(model, stand, q0, v0=None, dt=None, joint_limits=True, mar
                 continue
             j = kin.index(ax.drives)
             q, v = float(q0[names.index(ax.drives)]), float(v0[j])
-            centre, half = 0.5 * (ax.position_min + ax.position_max), 0.5 * (ax.position_max - ax.position_min)
-            lo, hi = centre - margin * half, centre + margin * half
-            vmax, amax = margin * ax.velocity_max, margin * ax.acceleration_max
+            lo, hi, vmax, amax = axis_limits(ax, margin)
             if dt is None:
                 reach_lo, reach_hi, moving = q, q, abs(v) > vmax
             else:  # the first step's rho within the speed and acceleration rows

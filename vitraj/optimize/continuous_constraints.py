@@ -47,7 +47,7 @@ from scipy.linalg import solveh_banded
 
 from ..dynamics.piecewise import Piecewise
 from .barrier import Barrier
-from .constraints import DEFAULT_MIN_TENSION, LinearLimits, TensionLimit
+from .constraints import DEFAULT_MIN_TENSION, LinearLimits, TensionLimit, axis_limits
 
 __all__ = ["ContinuousTensionLimit", "ContinuousLinearLimits", "ContinuousBarrier", "continuous_stand_limits",
            "continuous_configuration_limits", "continuous_constraints", "lobatto_nodes", "representer",
@@ -316,9 +316,8 @@ def continuous_stand_limits(dynamics, stand, margin=0.95) -> ContinuousLinearLim
                              f"kinematic configuration of {dyn.model.name!r} ({', '.join(kin)})")
         j = kin.index(ax.drives)
         col = int(dyn.K[j])
-        centre, half = 0.5 * (ax.position_min + ax.position_max), 0.5 * (ax.position_max - ax.position_min)
-        row(col, None, centre - margin * half, centre + margin * half, 2 * half, f"{ax.drives} position")
-        vmax, amax = margin * ax.velocity_max, margin * ax.acceleration_max
+        low, high, vmax, amax = axis_limits(ax, margin)
+        row(col, None, low, high, ax.position_max - ax.position_min, f"{ax.drives} position")
         row(dyn.nq + col, None, -vmax, vmax, ax.velocity_max, f"{ax.drives} velocity")
         row(None, dyn.nu + j, -amax, amax, ax.acceleration_max, f"{ax.drives} acceleration")
     return ContinuousLinearLimits(np.array(CX), np.array(CU), lo, hi, scale, names, kind="stand")
