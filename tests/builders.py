@@ -74,3 +74,16 @@ def closed_chain_3d():
     b.add_point_constraint("join", "a2e", ("b2", (0.1, 0, 0)), axes="x")
     b.add_plane_constraint("plane", ("a1e", (0, 0.1, 0)), ("b1", (0, 0, 0)), normal=(0, 1, 0.2))
     return b.build()
+
+
+def write_animation(path, channels, name="test", interpolation=None):
+    """Write a keyframe animation file: ``channels`` maps a channel name to its keys
+    ``[(time, value), ...]``; returns ``path``."""
+    lines = ["version = 1", f'name = "{name}"']
+    if interpolation:
+        lines.append(f'interpolation = "{interpolation}"')
+    for ch, keys in channels.items():
+        lines.append(f"[channels.{ch}]")
+        lines.append("keys = [ " + ", ".join(f"{{ time = {t!r}, value = {v!r} }}" for t, v in keys) + " ]")
+    path.write_text("\n".join(lines) + "\n")
+    return path

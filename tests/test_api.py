@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import vitraj
+from tests.builders import write_animation
 from vitraj.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -180,20 +181,10 @@ def test_start_counts_from_the_animations_first_key(tmp_path):
     """``start`` is seconds into the animation, as --start's help says: an animation keyed
     from 2 s to 3 s started 0.5 s in reads its value at 2.5 s (it used to read the absolute
     time 0.5 s, outside the keys, while a start of 0 meant its first key)."""
-    import textwrap
-
     from vitraj.model.files import load_model, models_dir
 
-    anim = tmp_path / "late.anim.toml"
-    anim.write_text(textwrap.dedent("""
-        version = 1
-        name = "late"
-        interpolation = "linear"
-        [channels.shoulder]
-        keys = [ { time = 2.0, value = 0.2 }, { time = 3.0, value = 1.2 } ]
-        [channels.elbow]
-        keys = [ { time = 2.0, value = 0.6 }, { time = 3.0, value = 0.6 } ]
-    """))
+    anim = write_animation(tmp_path / "late.anim.toml", {"shoulder": [(2.0, 0.2), (3.0, 1.2)],
+                                                         "elbow": [(2.0, 0.6), (3.0, 0.6)]}, interpolation="linear")
     model = load_model(models_dir() / "marionette_arm.toml")
     mapping = models_dir() / "waving_arm.map.toml"
     later = vitraj.Desired.from_animation(anim, mapping, model, 0.01, duration=0.5, start=0.5)

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from tests.builders import write_animation
 from vitraj.cli import main
 
 
@@ -153,19 +154,9 @@ def test_a_result_that_violates_its_constraints_is_said_so(tmp_path, capsys):
 def test_a_keyframe_channel_the_mapping_does_not_use_is_noted(tmp_path, capsys):
     """A channel of a keyframe file that no mapping entry reads (a typo in either file
     looks like this) is named; the run goes on."""
-    import textwrap
-
-    anim = tmp_path / "extra.anim.toml"
-    anim.write_text(textwrap.dedent("""
-        version = 1
-        name = "extra"
-        [channels.shoulder]
-        keys = [ { time = 0.0, value = 0.2 }, { time = 1.0, value = 0.4 } ]
-        [channels.elbow]
-        keys = [ { time = 0.0, value = 0.6 }, { time = 1.0, value = 0.6 } ]
-        [channels.wrist]
-        keys = [ { time = 0.0, value = 0.0 }, { time = 1.0, value = 0.1 } ]
-    """))
+    anim = write_animation(tmp_path / "extra.anim.toml", {"shoulder": [(0.0, 0.2), (1.0, 0.4)],
+                                                          "elbow": [(0.0, 0.6), (1.0, 0.6)],
+                                                          "wrist": [(0.0, 0.0), (1.0, 0.1)]})
     assert main(["optimize", "--animation", str(anim), "--duration", "0.5", "--max-iter", "2", "--no-figures",
                  "--out", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.builders import write_animation
 from vitraj.cli import main
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
@@ -197,15 +198,8 @@ def test_numbers_too_large_and_runs_too_long_are_refused(tmp_path, capsys):
     code, err = _run(["optimize", "--mapping", mapping, "--out", tmp_path / "out", "-q"], capsys)
     assert code == 2
     _assert_one_line(err, "heavy.map.toml", "must be at most 1e+12 in size")
-    anim = tmp_path / "long.anim.toml"
-    anim.write_text(textwrap.dedent("""
-        version = 1
-        name = "long"
-        [channels.shoulder]
-        keys = [ { time = 0.0, value = 0.2 }, { time = 1e9, value = 0.3 } ]
-        [channels.elbow]
-        keys = [ { time = 0.0, value = 0.6 }, { time = 1e9, value = 0.5 } ]
-    """))
+    anim = write_animation(tmp_path / "long.anim.toml", {"shoulder": [(0.0, 0.2), (1e9, 0.3)],
+                                                         "elbow": [(0.0, 0.6), (1e9, 0.5)]})
     code, err = _run(["optimize", "--animation", anim, "--out", tmp_path / "out", "-q"], capsys)
     assert code == 2
     _assert_one_line(err, "long.anim.toml", "more than a run takes")
@@ -233,16 +227,8 @@ def test_the_retarget_flag_decides_how_the_file_is_read(tmp_path, capsys):
 def test_singular_initial_pose_is_named(tmp_path, capsys):
     """The arm hanging straight below its string's origin: the string cannot act on the
     joints there (its gradient on them vanishes); say so, do not crash in linear algebra."""
-    anim = tmp_path / "hang.anim.toml"
-    anim.write_text(textwrap.dedent("""
-        version = 1
-        name = "hang"
-        interpolation = "linear"
-        [channels.shoulder]
-        keys = [ { time = 0.0, value = 0.0 }, { time = 1.0, value = 0.3 } ]
-        [channels.elbow]
-        keys = [ { time = 0.0, value = 0.0 }, { time = 1.0, value = 0.5 } ]
-    """))
+    anim = write_animation(tmp_path / "hang.anim.toml", {"shoulder": [(0.0, 0.0), (1.0, 0.3)],
+                                                         "elbow": [(0.0, 0.0), (1.0, 0.5)]}, interpolation="linear")
     mapping = tmp_path / "hang.map.toml"
     mapping.write_text(textwrap.dedent("""
         version = 1
