@@ -15,7 +15,9 @@ this script
    optimizer (e.g. the constrained one in which strings only pull) by changing that
    function alone;
 
-and prints a table and writes experiments/results/mocap_real.json.
+and prints a table and writes experiments/results/mocap_real.json (with any option other
+than the defaults: mocap_real_variant.json, so that a variant does not replace the
+results the README cites; ``--out`` names another file).
 
     python experiments/mocap_real.py                       # both clips, the defaults
     python experiments/mocap_real.py --clip walk --max-iter 60 --min-tension 0 --initial desired
@@ -200,8 +202,16 @@ def main(argv=None):
                     help="scale the retargeted configurations' tracking weights (default 1: the retarget file's)")
     ap.add_argument("--initial", choices=["held", "desired"], default=DEFAULT_OPTIONS["initial"])
     ap.add_argument("--retarget-only", action="store_true", help="retarget and place the strings, do not optimize")
-    ap.add_argument("--out", default=str(HERE / "results" / "mocap_real.json"))
+    ap.add_argument("--out", help="JSON file to write (default: experiments/results/mocap_real.json for the run with "
+                                   "every default, the results the README cites; mocap_real_variant.json for any "
+                                   "other, so that a variant does not replace them)")
     args = ap.parse_args(argv)
+    if args.out is None:
+        given, defaults = vars(args), vars(ap.parse_args([]))
+        given["clip"] = sorted(set(args.clip or CLIPS))
+        defaults["clip"] = sorted(CLIPS)
+        variant = any(given[k] != defaults[k] for k in given if k != "out")
+        args.out = str(HERE / "results" / ("mocap_real_variant.json" if variant else "mocap_real.json"))
     schedule = []
     for item in args.schedule.split(","):
         method, _, count = item.partition(":")
