@@ -91,6 +91,11 @@ OPTIONS = [
     (["optimize", "--duration", "0.505"], "--duration: duration 0.505 s is not a whole number of steps"),
     (["optimize", "--start", "100"], "--start: start 100 s is outside the animation"),
     (["optimize", "--duration", "100"], "--duration: the run (start 0 s, duration 100 s) ends at 100 s"),
+    # too little of the animation left for a run: the flag, not the (good) animation file
+    (["optimize", "--start", "7.99"], "--start: the animation gives 1 step(s) of 0.01 s from 7.99 s"),
+    (["optimize", "--dt", "100"], "--dt: the animation from 0 s to its end at 8 s is shorter than one step"),
+    (["optimize", "--dt", "1e-7"], "--dt: the animation from 0 s to its end at 8 s is 8e+07 steps"),
+    (["optimize", "--max-iter", "1e3"], "--max-iter: expected a non-negative integer"),
 ]
 
 

@@ -598,7 +598,7 @@ def run(problem, *, observers=(), say=None) -> Result:
     if a["retarget"]:
         model.kernels().level(2, progress=(lambda msg: say(f"  {model.name} kernels, {msg}")) if say else None)
     duration = None if a["duration"] == "all" else a["duration"]
-    from .animation.errors import AnimationFileError, SpanError
+    from .animation.errors import SpanError
 
     try:
         desired, retargeted = _desired_from_files(model, anim_path, map_path, d["dt"], duration, a["start"] or None,
@@ -606,9 +606,11 @@ def run(problem, *, observers=(), say=None) -> Result:
     except SpanError as exc:  # the span asked of the animation: name what asked it (a key, a flag)
         raise problem.error(exc.problem_key, f"{exc.reason} ({anim_path.name})") from None
     desired = Desired._of(desired)
-    if desired.N < 2 and duration is None:  # the whole animation is too short: the animation's fault
-        raise AnimationFileError(anim_path, f"the animation gives {desired.N} step(s) of {d['dt']:g} s; a run needs "
-                                 "at least 2 (a longer animation or a smaller dt)")
+    if desired.N < 2 and duration is None:  # what is left of the animation holds one step: name what asked
+        at_fault = "animation.start" if a["start"] else "dt"
+        raise problem.error(at_fault, f"the animation gives {desired.N} step(s) of {d['dt']:g} s from "
+                            f"{float(a['start'] or 0):g} s; a run needs at least 2 (an earlier start, a smaller dt "
+                            f"or a longer animation) ({anim_path.name})")
     if say:
         say(f"desired trajectory: {desired.N} steps of {d['dt']} s from {anim_path.name} via {map_path.name}")
     result = _execute(model, desired, d, observers=observers, say=say, model_path=model_path, problem=problem)

@@ -40,9 +40,10 @@ def _number(kind, test, what):
     def parse(text):
         try:
             value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if not (np.isfinite(value) and test(value)):
+            ok = bool(np.isfinite(float(value))) and test(value)
+        except (ValueError, OverflowError):  # not a number, or an integer past a float's range
+            ok = False
+        if not ok:
             raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
         return value
     parse.__name__ = what  # argparse names the type in its messages
@@ -399,15 +400,17 @@ def build_parser():
                    help="problem file (.problem.toml; or a result directory, to run its problem again): "
                         "everything that defines the run; the other flags override its values (default: "
                         "models/waving_arm.problem.toml; format: docs/problem-files.md)")
-    s.add_argument("--animation", help="keyframe (.anim.toml) or BVH animation (default: waving arm)")
-    s.add_argument("--mapping", help="mapping file (default: models/waving_arm.map.toml)")
+    s.add_argument("--animation", help="keyframe (.anim.toml) or BVH animation (default: the problem's, models/waving_arm.anim.toml)")
+    s.add_argument("--mapping", help="mapping file (default: the problem's, models/waving_arm.map.toml)")
     s.add_argument("--method", choices=["discrete", "continuous"], default=None,
                    help="time base of the optimizer (default: the problem's, discrete)")
     s.add_argument("--dt", type=positive_seconds, default=None, help="time step in s (default: the problem's, 0.01)")
     s.add_argument("--duration", type=positive_seconds, default=None,
-                   help="seconds of animation to use (default: all)")
+                   help="seconds of animation to use, a whole number of steps (default: the problem's, all: as many "
+                        "whole steps as fit before the animation's end)")
     s.add_argument("--start", type=nonneg_seconds, default=None, metavar="S",
-                   help="seconds into the animation where the run starts (default: its start)")
+                   help="seconds into the animation, from its first key, where the run starts (default: the "
+                        "problem's, the first key)")
     s.add_argument("--retarget", metavar="FILE",
                    help="retarget file (.retarget.toml): follow a BVH clip's segment directions (instead of --mapping)")
     s.add_argument("--hold", type=nonneg_newtons, default=None, metavar="N",

@@ -306,12 +306,13 @@ def check_span(animation: Animation, dt: float, duration: float | None = None, *
                    f"a run needs at least one step before its end)", "animation.start")
     if duration is None:
         n = int(np.floor((t1 - t_start) * time_scale / dt + 1e-6))
-        if n < 1:
+        if n < 1:  # the step asked for, or the start (when the whole animation holds a step)
+            at_fault = "animation.start" if start is not None and (t1 - t0) * time_scale / dt >= 1 else "dt"
             raise fail(f"the animation from {t_start:g} s to its end at {t1:g} s is shorter "
-                       f"than one step of {dt:g} s")
+                       f"than one step of {dt:g} s", at_fault)
         if n > MAX_STEPS:
             raise fail(f"the animation from {t_start:g} s to its end at {t1:g} s is {n:.3g} steps of {dt:g} s, "
-                       f"more than a run takes ({MAX_STEPS:.0e}): give a duration, or a larger dt")
+                       f"more than a run takes ({MAX_STEPS:.0e}): give a duration, or a larger dt", "dt")
         tau = np.arange(n + 1) * dt
     else:
         if not (np.isfinite(duration) and duration > 0):
