@@ -275,3 +275,21 @@ def test_toml_fallback_for_python_310(tmp_path):
                           cwd=Path(__file__).resolve().parents[1])
     assert proc.returncode == 0, proc.stderr
     assert "string_x, string_length" in proc.stdout
+
+
+@pytest.mark.parametrize("key,line", [("constraints.stand", 'stand = "nofile.toml"'),
+                                      ("animation.mapping", 'mapping = "nofile.map.toml"')])
+def test_a_problem_file_naming_a_missing_file_is_named_with_its_key(tmp_path, capsys, key, line):
+    """The problem file and the key that named the missing file, not only its path."""
+    text = (MODELS / "waving_arm.problem.toml").read_text()
+    field = line.split(" = ")[0]
+    lines = [line if ln.startswith(f"{field} = ") else ln for ln in text.splitlines()]
+    assert line in lines
+    problem = tmp_path / "a.problem.toml"
+    problem.write_text("\n".join(lines).replace('"marionette_arm.toml"', f'"{MODELS / "marionette_arm.toml"}"')
+                       .replace('"waving_arm.anim.toml"', f'"{MODELS / "waving_arm.anim.toml"}"')
+                       .replace('"waving_arm.map.toml"', f'"{MODELS / "waving_arm.map.toml"}"'))
+    code, err = _run(["optimize", "--problem", problem, "--out", tmp_path / "out", "-q"], capsys)
+    assert code == 2
+    _assert_one_line(err, "a.problem.toml", f"{key}:", str(tmp_path / line.split('"')[1]), "not found")
+    assert not (tmp_path / "out").exists()

@@ -559,6 +559,25 @@ def _model_file(model):
     return Path(src) if src and src != "<builder>" and Path(src).is_file() else None
 
 
+def _check_files(problem):
+    """Every file the problem names exists and is a file: else the error names the key
+    (and the problem file, or the flag, that set it), not only the missing path."""
+    d = problem.data
+    named = [("model", d["model"]), ("animation.file", d["animation"]["file"]),
+             ("animation.mapping", d["animation"]["mapping"]), ("animation.retarget", d["animation"]["retarget"]),
+             ("constraints.stand", d["constraints"]["stand"])]
+    for key, value in named:
+        if not value or (key == "constraints.stand" and value in ("none", "model", "auto")):
+            continue
+        if key == "animation.mapping" and d["animation"]["retarget"]:
+            continue  # the retarget file is the one read
+        path = Path(value)
+        if path.is_dir():
+            raise problem.error(key, f"{path}: is a directory, not a file")
+        if not path.exists():
+            raise problem.error(key, f"{path}: not found")
+
+
 def run(problem, *, observers=(), say=None) -> Result:
     """Carry out a problem (:class:`~vitraj.problem.Problem` or a problem file's path).
 
@@ -590,6 +609,7 @@ def run(problem, *, observers=(), say=None) -> Result:
     if not isinstance(problem, Problem):
         problem = load_problem(problem)
     d = problem.data
+    _check_files(problem)
     model_path = Path(d["model"])
     model = load_model(model_path)
     a = d["animation"]
