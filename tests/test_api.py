@@ -260,3 +260,20 @@ def test_track_arguments_of_the_wrong_kind_are_named():
                                      "min_tension": np.float32(0.3)}, max_iter=np.int64(2))):
         kwargs = {"max_iter": 2, **kwargs}
         assert vitraj.track(model, desired, **kwargs).meta["iterations"] <= 2
+
+
+def test_from_arrays_weights_default_to_a_mapping_files():
+    """Desired.from_arrays without weights gives the configurations a mapping file's
+    default weights (100 mapped, 0.01 free), so that the bundled wave given as arrays has
+    the weights of the same wave mapped from its file (the default was 1 / 1e-4: the same
+    ratio, a hundredth of the tracking weight per second)."""
+    from vitraj.animation import load_mapping, read_animation
+    from vitraj.animation.mapping import desired_trajectory
+    from vitraj.model.files import load_model, models_dir
+
+    model = load_model(models_dir() / "marionette_arm.toml")
+    mapped = desired_trajectory(read_animation(models_dir() / "waving_arm.anim.toml"),
+                                load_mapping(models_dir() / "waving_arm.map.toml"), model, 0.01)
+    arrays = vitraj.Desired.from_arrays(mapped.t, mapped.q, model=model, mapped=mapped.mapped)
+    np.testing.assert_array_equal(arrays.weights, mapped.weights)
+    np.testing.assert_array_equal(arrays.weights[mapped.mapped], 100.0)

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .animation.mapping import DesiredTrajectory
+from .animation.mapping import DEFAULT_FREE_WEIGHT, DEFAULT_WEIGHT, DesiredTrajectory
 from .log.results import Result, load_result
 from .pipeline import WeightError, Weights
 from .problem import Problem, ProblemFileError, _Origins, _validate, load_problem
@@ -78,8 +78,9 @@ class Desired(DesiredTrajectory):
             Desired configurations, columns in the model's order (``model.config_names``).
         weights : (nq,) array or dict, optional
             Relative tracking weights (a dict: configuration name -> weight, others 0);
-            default 1 for the ``mapped`` configurations and 1e-4 for the others (the
-            ratio of a mapping file's default mapped and free weights, 100 : 0.01).
+            default a mapping file's defaults, 100 for the ``mapped`` configurations and
+            0.01 for the others, so that a motion given as arrays is tracked as the same
+            motion mapped from a file is.
         model : Model, optional
             Gives the configuration names (or ``names``).
         names : sequence of str, optional
@@ -138,7 +139,7 @@ class Desired(DesiredTrajectory):
             raise ValueError(f"mapped must have one entry per configuration ({len(names)}), got shape "
                              f"{np.shape(mapped)}")
         if weights is None:
-            w = np.where(np.asarray(mapped, bool), 1.0, 1e-4)
+            w = np.where(np.asarray(mapped, bool), DEFAULT_WEIGHT, DEFAULT_FREE_WEIGHT)
         elif isinstance(weights, dict):
             unknown = [k for k in weights if k not in names]
             if unknown:
