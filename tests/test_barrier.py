@@ -14,6 +14,7 @@ from vitraj.model.model import ModelBuilder
 from vitraj.optimize.constraints import LinearLimits, TensionLimit
 from vitraj.optimize.cost import TrackingCost, kinematic_acceleration_weights
 from vitraj.optimize.discrete import DiscreteProblem
+from vitraj.optimize.pronto import OptimizationWarning
 
 
 def _oscillator(dt=0.05):
@@ -101,7 +102,7 @@ def test_a_start_that_violates_a_row_slightly_stays_near_its_optimum():
     """The feasibility phase fixes the violated rows and leaves the others alone
     (docs/constraints.md §4): the bundled wave's optimum within the stand, restarted with
     the tension floor raised 0.05 N above its smallest tension, reaches the raised
-    problem's optimum in fewer iterations than the held start does (23 against 27).
+    problem's optimum in fewer iterations than the held start does (20 against 27).
     Before, the phase weighted the whole barrier 1e6, which pushed every row within one
     scale of its bound (all the stand's rows: their scale is the axis range) toward the
     middle: 50 iterations, 38 of them in that phase, and not converged, at tracking cost
@@ -128,6 +129,32 @@ def test_a_start_that_violates_a_row_slightly_stays_near_its_optimum():
     assert raised.tracking_cost(restart.trajectory) == pytest.approx(raised.tracking_cost(direct.trajectory),
                                                                      rel=1e-6)
     assert restart.iterations < direct.iterations, (restart.iterations, direct.iterations)
+
+
+def test_an_infeasible_held_start_becomes_feasible():
+    """The bundled wave at a 2 N floor: no string pulling 4 N holds its first pose, so the
+    held start violates the floor. The feasibility phase, its barrier at ten times the
+    initial eps (docs/constraints.md §4), makes it feasible within 80 iterations (after
+    74); with the barrier at the initial eps itself the string was still 0.64 N short of
+    its floor after 100 (a review found it; before eq. 2.4 it took 15)."""
+    from vitraj.animation import load_mapping, read_animation
+    from vitraj.animation.mapping import desired_trajectory
+    from vitraj.model.files import load_model, models_dir
+    from vitraj.pipeline import tracking_constraints, tracking_optimizer, tracking_problem
+    from vitraj.playback.stand import load_stand
+
+    model = load_model(models_dir() / "marionette_arm.toml")
+    stand = load_stand(models_dir() / "stand_marionette_arm.toml")
+    desired = desired_trajectory(read_animation(models_dir() / "waving_arm.anim.toml"),
+                                 load_mapping(models_dir() / "waving_arm.map.toml"), model, 0.01)
+    system, cost, eta0, _ = tracking_problem(model, desired, 0.01, min_tension=2.0, stand=stand)
+    problem = tracking_optimizer(system, cost, tracking_constraints(system, stand, 2.0))
+    assert problem.barrier.min_scaled(eta0) < 0  # the start violates the floor
+    with pytest.warns(OptimizationWarning):  # it stops at the limit, before the optimum
+        res = problem.solve(eta0, schedule="newton", max_iter=80)
+    assert res.feasible, res.message
+    assert res.stages[0].delta > 0 and any(s.delta == 0 for s in res.stages)  # through phase 1, and out
+    assert TensionLimit(system, 2.0).tensions(res.trajectory)[1:].min() >= 2.0
 
 
 def test_constraint_costs_tracking_and_holds():

@@ -476,7 +476,8 @@ class Continuation:
     stage is solved well enough; see the module docstring and docs/constraints.md).
 
     Phase 1, while the trajectory violates a constraint (a feasibility phase): the
-    approximate barrier at the initial ``eps`` plus the violation penalty
+    approximate barrier at :attr:`feasibility_barrier_factor` times the initial ``eps``
+    plus the violation penalty
     ``feasibility_epsilon dt sum ½ min(0, x - t)^2`` (``t`` =
     :attr:`Barrier.penalty_target`; docs/constraints.md, eq. 2.4), so that the violated
     rows are pulled inside while the others keep their usual barrier, with ``delta``
@@ -505,6 +506,12 @@ class Continuation:
         scaled unit], at least the initial ``eps``.
     """
 
+    #: the feasibility phase's barrier weight, in multiples of the initial ``eps``
+    #: (docs/constraints.md, eq. 2.4): with the initial ``eps`` itself, rows near their bounds
+    #: were pushed across them while the penalty repaired the violated ones (measured in §4:
+    #: the bundled wave at a 2 N floor ended infeasible after 100 iterations)
+    feasibility_barrier_factor = 10.0
+
     def __init__(self, barrier, epsilon=(100.0, 0.01), shrink=0.1, delta0=0.5, delta_shrink=0.2,
                  max_infeasible_stages=8, stage_tol=0.1, feasibility_epsilon=1e6):
         eps0, eps_final = (float(epsilon), float(epsilon)) if np.isscalar(epsilon) else map(float, epsilon)
@@ -532,8 +539,9 @@ class Continuation:
         """Set the first stage for the initial trajectory ``eta``."""
         b = self.barrier
         feasible = b.min_scaled(eta) > 0
-        b.epsilon = self.epsilon0
-        b.penalty = 0.0 if feasible else self.feasibility_epsilon / self.epsilon0
+        eps_feasibility = self.feasibility_barrier_factor * self.epsilon0
+        b.epsilon = self.epsilon0 if feasible else eps_feasibility
+        b.penalty = 0.0 if feasible else self.feasibility_epsilon / eps_feasibility
         b.delta = 0.0 if feasible else self.delta0
         b.boundary_relax = 1.0  # a stage after a shrink relaxes it (advance); not the first
         b.reset_duals()
