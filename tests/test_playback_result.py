@@ -81,9 +81,9 @@ def test_gains_with_wrong_shape(tmp_path):
 def test_unreadable_file(tmp_path):
     p = tmp_path / "result.npz"
     p.write_bytes(b"not a zip")
-    with pytest.raises(ResultFileError, match="<file>: not a readable .npz"):
+    with pytest.raises(ResultFileError, match=": not a readable .npz"):
         load_result(p)
-    with pytest.raises(ResultFileError, match="<file>: not found"):
+    with pytest.raises(ResultFileError, match=": not found"):
         load_result(tmp_path / "missing.npz")
 
 
@@ -102,6 +102,6 @@ def test_a_result_directory_means_its_result_npz(tmp_path):
     p = write(tmp_path, q=q)
     assert p.parent == tmp_path and p.name == "result.npz"
     np.testing.assert_array_equal(load_result(tmp_path).t, load_result(p).t)
-    with pytest.raises(ResultFileError, match=r"empty[/\\]result.npz: <file>: not found"):
+    with pytest.raises(ResultFileError, match=r"empty[/\\]result.npz: not found"):
         (tmp_path / "empty").mkdir()
         load_result(tmp_path / "empty")

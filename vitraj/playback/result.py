@@ -169,10 +169,10 @@ def load_result_meta(path: str | Path) -> dict | None:
     try:
         data = json.loads(meta.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
-        raise ResultFileError(f"{meta}: <file>: not a readable JSON file "
+        raise ResultFileError(f"{meta}: not a readable JSON file "
                               f"({type(e).__name__}: {e})") from None
     if not isinstance(data, dict):
-        raise ResultFileError(f"{meta}: <file>: expected a JSON object, got {type(data).__name__}")
+        raise ResultFileError(f"{meta}: expected a JSON object, got {type(data).__name__}")
     return data
 
 
@@ -199,28 +199,28 @@ def load_result(path: str | Path) -> PlaybackResult:
         p = p / "result.npz"
     fname = str(p)
     if not p.exists():
-        raise ResultFileError(f"{fname}: <file>: not found")
+        raise ResultFileError(f"{fname}: not found")
     if p.is_dir():
-        raise ResultFileError(f"{fname}: <file>: is a directory, not a result file")
+        raise ResultFileError(f"{fname}: is a directory, not a result file")
     if not p.is_file():
-        raise ResultFileError(f"{fname}: <file>: not a regular file")
+        raise ResultFileError(f"{fname}: not a regular file")
     try:
         z = np.load(p, allow_pickle=False)
     except PermissionError:
-        raise ResultFileError(f"{fname}: <file>: cannot be read (permission denied)") from None
+        raise ResultFileError(f"{fname}: cannot be read (permission denied)") from None
     except ValueError as e:
         # numpy takes a file that is neither a zip nor a .npy for a pickle
         with open(p, "rb") as f:
             pickled = f.read(1) == b"\x80"
         if "pickle" in str(e) and pickled:
-            raise ResultFileError(f"{fname}: <file>: holds pickled Python objects; refused "
+            raise ResultFileError(f"{fname}: holds pickled Python objects; refused "
                                   "(results are loaded with allow_pickle=False)") from None
-        raise ResultFileError(f"{fname}: <file>: not a readable .npz (neither a zip archive "
+        raise ResultFileError(f"{fname}: not a readable .npz (neither a zip archive "
                               "nor a .npy array)") from None
     except Exception as e:  # noqa: BLE001 - report any unreadable file the same way
-        raise ResultFileError(f"{fname}: <file>: not a readable .npz ({type(e).__name__}: {e})") from None
+        raise ResultFileError(f"{fname}: not a readable .npz ({type(e).__name__}: {e})") from None
     if not isinstance(z, np.lib.npyio.NpzFile):
-        raise ResultFileError(f"{fname}: <file>: a single .npy array, not a result archive "
+        raise ResultFileError(f"{fname}: a single .npy array, not a result archive "
                               "(.npz with t, dt, q, config_names, kinematic_names)")
     with z:
         z = _Members(z, fname)

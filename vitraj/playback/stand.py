@@ -640,22 +640,22 @@ def read_toml(path: str | Path, what: str = "stand file") -> dict:
     p = Path(path)
     try:
         if not p.exists():
-            raise StandFileError(f"{p}: <file>: not found")
+            raise StandFileError(f"{p}: not found")
         if p.is_dir():
-            raise StandFileError(f"{p}: <file>: is a directory, not a {what}")
+            raise StandFileError(f"{p}: is a directory, not a {what}")
         if not p.is_file():
-            raise StandFileError(f"{p}: <file>: not a regular file")
+            raise StandFileError(f"{p}: not a regular file")
         if p.stat().st_size > _MAX_STAND_FILE:
-            raise StandFileError(f"{p}: <file>: {p.stat().st_size} bytes, too large for a {what}")
+            raise StandFileError(f"{p}: {p.stat().st_size} bytes, too large for a {what}")
         raw = p.read_bytes()
     except PermissionError:
-        raise StandFileError(f"{p}: <file>: cannot be read (permission denied)") from None
+        raise StandFileError(f"{p}: cannot be read (permission denied)") from None
     except OSError as e:
-        raise StandFileError(f"{p}: <file>: cannot be read ({e.strerror or e})") from None
+        raise StandFileError(f"{p}: cannot be read ({e.strerror or e})") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise StandFileError(f"{p}: <file>: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset "
+        raise StandFileError(f"{p}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset "
                              f"{e.start})") from None
     try:
         return parse_toml(text, p)  # the project's one TOML reader (tomli on Python 3.10)
