@@ -2,9 +2,10 @@
 string-driven mechanisms (marionettes).
 
 Public entry points are imported lazily so that ``import vitraj`` stays cheap:
-``load_model``, ``ModelBuilder``, ``Model``, ``MidpointVI``, ``ConvergenceError``,
-``from_urdf``; the researcher's API (:mod:`vitraj.api`): ``Desired``, ``Weights``,
-``track``, ``run``, ``load_result``, ``Result``, ``Problem``, ``load_problem``.
+``load_model``, ``ModelBuilder``, ``Model``, ``ModelError``, ``MidpointVI``,
+``ConvergenceError``, ``from_urdf``; the researcher's API (:mod:`vitraj.api`):
+``Desired``, ``Weights``, ``track``, ``run``, ``load_result``, ``Result``, ``Problem``,
+``load_problem``, ``ProblemFileError``.
 """
 
 __version__ = "0.1.0"

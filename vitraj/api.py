@@ -292,8 +292,20 @@ def kernel_levels(method: str) -> tuple:
 
 def prepare_kernels(model, method="discrete", say=None) -> float:
     """Generate (or load from the cache) every kernel level a run of ``method`` uses, so
-    that nothing is generated mid-iteration; ``say`` gets progress lines. Returns the
-    time taken [s]."""
+    that nothing is generated mid-iteration.
+
+    Parameters
+    ----------
+    model : Model
+    method : {"discrete", "continuous"}, default "discrete"
+    say : callable, optional
+        Gets progress lines.
+
+    Returns
+    -------
+    float
+        The time taken [s].
+    """
     t0 = time.perf_counter()
     for level in kernel_levels(method):
         model.kernels().level(level, progress=(lambda msg: say(f"  {model.name} kernels, {msg}")) if say else None)
@@ -386,8 +398,11 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
         ``stand`` (``"model"``: the stand the model file names, the default; a stand
         file or :class:`~vitraj.playback.stand.Stand`; None), ``joint_limits`` (bool).
     schedule : "auto", a method, or a list of (method, count)
-        Descent methods (count None: to the end).
-    method : {"discrete", "continuous"}
+        Descent methods (count None: to the end); default ``"auto"``: Newton with
+        constraints, else steepest descent for 4 iterations then Newton (discrete), or
+        quasi-Newton for 2 then Newton (continuous).
+    method : {"discrete", "continuous"}, default "discrete"
+        The time base (docs/continuous.md for the continuous one).
     initial : {"auto", "desired", "hold"}
         The initial trajectory's start (docs/problem-files.md); ``"hold"``: a
         string-held start whose strings pull at least ``hold`` [N].
@@ -397,8 +412,12 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
         With ``initial="hold"``, the free string origins' desired paths travel with
         their hooks across the ground (:func:`~vitraj.dynamics.holding.hold_start`
         ``follow``; default False, the problem default ``initial.follow``).
-    max_iter, atol, rtol : the PRONTO loop's (:func:`~vitraj.optimize.pronto.optimize`)
-    integrator_tol : the midpoint VI's Newton tolerance
+    max_iter : int, default 100
+        Iteration limit of the PRONTO loop (:func:`~vitraj.optimize.pronto.optimize`).
+    atol, rtol : float, optional
+        The loop's stop test, ``-Dg.zeta <= max(atol, rtol * g)`` (None: 1e-9 and 1e-8).
+    integrator_tol : float, optional
+        The midpoint VI's Newton tolerance (None: 1e-11).
     barrier : dict, optional
         Options of :func:`~vitraj.optimize.barrier.solve_with_barrier` (``epsilon``,
         ``shrink``, ...).
@@ -650,6 +669,13 @@ def replay_cost(result, factor: int = 10) -> dict:
     (:func:`vitraj.pipeline.tracking_cost`) is evaluated on the replay against the
     desired trajectory sampled on the fine step (from the problem's files when the
     result has a problem, else the cubic spline through the desired samples).
+
+    Parameters
+    ----------
+    result : Result
+        A discrete result (:func:`track`, :func:`run` or :func:`load_result`).
+    factor : int, default 10
+        The replay's step is ``dt / factor``.
 
     Returns
     -------

@@ -82,26 +82,28 @@ class Weights:
 
     Parameters
     ----------
-    tracking_rate : float
+    tracking_rate : float, default 100
         [1/s] A configuration's weight is ``tracking_rate`` times its relative weight
         in the desired trajectory (``desired.weights``: the mapping or retarget file's).
-    configurations : dict
+    configurations : dict, default {}
         Configuration name -> weight [1/s per unit^2], overriding the above.
-    dynamic_rate : float or dict
-        Dynamic configurations' momenta (discrete) or velocities (continuous); a
-        number, or a table by dynamic configuration name.
-    kinematic_velocity : float or dict
-        Kinematic velocities (desired: the desired motion's); number or per kinematic
-        configuration.
-    input : float or dict
+    dynamic_rate : float or dict, default 0.1
+        Dynamic configurations' momenta (discrete) or velocities (continuous)
+        [1/s per (unit/s)^2]; a number, or a table by dynamic configuration name.
+    kinematic_velocity : float or dict, default 1
+        Kinematic velocities (desired: the desired motion's) [1/s per (m/s)^2];
+        number or per kinematic configuration.
+    input : float or dict, default 0.1
         Inputs toward the desired ones: force inputs toward 0 and the string inputs
         ``rho_k = q^K_{k+1}`` toward the desired string values (in continuous time,
-        an added weight on the kinematic configurations); number or per input /
+        an added weight on the kinematic configurations) [1/s per unit^2: per N^2
+        for a force input, per m^2 for a string input]; number or per input /
         kinematic configuration name.
-    kinematic_acceleration : float or dict
+    kinematic_acceleration : float or dict, default 0.1
         Kinematic accelerations (string motion kept smooth; the continuous
-        formulation's input); number or per kinematic configuration.
-    terminal : float
+        formulation's input) [1/s per (m/s^2)^2]; number or per kinematic
+        configuration.
+    terminal : float, default 0.01
         [s] The terminal weight is ``terminal`` times the state weight.
     """
 
