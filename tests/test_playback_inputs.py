@@ -127,6 +127,13 @@ def out_holds_a_run(tmp):
     return options("--out", str(run))(tmp)
 
 
+def out_holds_a_run_behind_dotdot(tmp):
+    """``--out missing/../earlier``: ``missing`` does not exist, so the path as given does
+    not exist either until ``mkdir -p`` creates ``missing``; it names ``earlier``."""
+    out_holds_a_run(tmp)
+    return options("--out", str(tmp / "missing" / ".." / "earlier"))(tmp)
+
+
 def no_stand_no_result_json(tmp):
     return [str(_good(tmp)), "--simulate"]
 
@@ -204,6 +211,8 @@ CASES = [
     ("--out a file", out_is_a_file, "exists and is not a directory"),
     ("--out ''", options("--out", ""), "--out: empty path"),
     ("--out holds a run", out_holds_a_run, "already holds a playback run (recording.jsonl)"),
+    ("--out missing/../run", out_holds_a_run_behind_dotdot,
+     "earlier: already holds a playback run (recording.jsonl)"),
     ("unknown option", options("--bogus"), "unrecognized arguments: --bogus"),
     # a result and a stand that do not belong together
     ("no --stand, no result.json", no_stand_no_result_json,
@@ -241,6 +250,11 @@ def test_nothing_of_the_users_is_touched(tmp_path, capsys):
     afile.write_text("mine")
     assert play_main(options("--out", str(afile))(tmp_path)) == 2
     assert afile.read_text() == "mine"
+    # the same run named through a directory that does not exist: still refused, and
+    # that directory is not created
+    assert play_main(options("--out", str(tmp_path / "nope" / ".." / "earlier"))(tmp_path)) == 2
+    assert (run / "recording.jsonl").read_text() == "precious\n"
+    assert sorted(os.listdir(run)) == ["recording.jsonl"] and not (tmp_path / "nope").exists()
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root reads files whatever their mode")

@@ -129,10 +129,20 @@ def play_main(argv: list[str] | None = None) -> int:
 
 
 def _output_dir(given: str | None) -> Path:
+    """The run's output directory, created; refused if it already holds a playback run.
+
+    The path is resolved first (symbolic links and ``..`` as the kernel follows
+    them), so that ``--out new/../earlier`` names ``earlier`` whether or not
+    ``new`` exists: tested as given, a ``..`` after a missing directory hides the
+    earlier run until ``mkdir`` creates that directory, and the run overwrote it.
+    """
     if given is not None:
         if not given.strip():
             raise UsageError("--out: empty path")
-        out = Path(given)
+        try:
+            out = Path(given).resolve()
+        except (OSError, RuntimeError) as e:  # a symbolic-link loop
+            raise UsageError(f"--out {given}: cannot resolve it ({e})") from None
     else:
         base = Path("out/playback") / time.strftime("%Y%m%d-%H%M%S")
         out, k = base, 1
@@ -157,10 +167,14 @@ def _reserve(path: Path, size: int = _SUMMARY_RESERVE) -> None:
     """Write a placeholder summary now, so that its space is allocated before the run."""
     text = json.dumps({"status": "running", "note": "playback in progress or killed"})
     try:
-        with open(path, "w") as f:
+        # "x": never overwrite a summary that appeared since _output_dir looked
+        with open(path, "x") as f:
             f.write(text + " " * max(0, size - len(text) - 1) + "\n")
             f.flush()
             os.fsync(f.fileno())
+    except FileExistsError:
+        raise UsageError(f"--out {path.parent}: already holds a playback run ({path.name}); "
+                         "choose another directory (nothing is overwritten)") from None
     except OSError as e:
         raise UsageError(f"--out {path.parent}: cannot write in it ({e.strerror or e})") from None
 
