@@ -109,6 +109,14 @@ def bad_result_json(tmp):
     return [str(p), "--stand", str(BENCH), "--simulate"]
 
 
+def result_json_field(meta: dict):
+    def make(tmp):
+        p = _good(tmp)
+        (tmp / "result.json").write_text(json.dumps(meta))
+        return [str(p), "--stand", str(BENCH), "--simulate"]
+    return make
+
+
 def options(*extra):
     def make(tmp):
         return [str(_good(tmp)), "--stand", str(BENCH), "--simulate", *extra]
@@ -198,6 +206,18 @@ CASES = [
     ("result: directory without result.npz", result_dir_without_npz,
      "result.npz: <file>: not found"),
     ("result: bad result.json", bad_result_json, "result.json: <file>: not a readable JSON file"),
+    ("result.json: worst_violation a list",
+     result_json_field({"constraints": {"feasible": False, "worst_violation": [1, 2]}}),
+     "result.json: constraints.worst_violation: expected an object {row: amount}, got [1, 2]"),
+    ("result.json: a violation not a number",
+     result_json_field({"constraints": {"feasible": False, "worst_violation": {"L1 >= 0.1": "x"}}}),
+     "result.json: constraints.worst_violation.L1 >= 0.1: expected a number, got \"x\""),
+    ("result.json: feasible a string", result_json_field({"constraints": {"feasible": "no"}}),
+     "result.json: constraints.feasible: expected true or false, got \"no\""),
+    ("result.json: constraints a list", result_json_field({"constraints": []}),
+     "result.json: constraints: expected an object, got []"),
+    ("result.json: model_hash a number", result_json_field({"model_hash": 5}),
+     "result.json: model_hash: expected the model file's SHA-256 (a string), got 5"),
     # option values
     ("--rate nan", options("--rate", "nan"), "--rate: must be a finite number > 0 Hz"),
     ("--rate -5", options("--rate", "-5"), "--rate: must be a finite number > 0 Hz"),

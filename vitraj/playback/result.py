@@ -38,7 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ResultFileError", "PlaybackResult", "load_result", "load_result_meta", "save_result"]
+__all__ = ["ResultFileError", "PlaybackResult", "load_result", "load_result_meta", "check_result_meta",
+           "META_FIELDS", "save_result"]
 
 
 class ResultFileError(ValueError):
@@ -160,7 +161,9 @@ def load_result_meta(path: str | Path) -> dict | None:
     Raises
     ------
     ResultFileError
-        If ``result.json`` exists but is unreadable or not a JSON object.
+        If ``result.json`` exists but is unreadable or not a JSON object, or if
+        a field playback reads (:data:`META_FIELDS`) has another type than the
+        optimizer writes; the message names the file and the key.
     """
     p = Path(path)
     meta = (p if p.is_dir() else p.parent) / "result.json"
@@ -173,7 +176,54 @@ def load_result_meta(path: str | Path) -> dict | None:
                               f"({type(e).__name__}: {e})") from None
     if not isinstance(data, dict):
         raise ResultFileError(f"{meta}: <file>: expected a JSON object, got {type(data).__name__}")
+    check_result_meta(data, meta)
     return data
+
+
+_NUMBER = (int, float)
+#: The ``result.json`` fields playback reads: (key, JSON types, what the optimizer writes).
+#: Each may be missing or null.  ``constraints.worst_violation`` maps row names to numbers.
+META_FIELDS = (("model", (str,), "the model file's path (a string)"),
+               ("model_hash", (str,), "the model file's SHA-256 (a string)"),
+               ("stand", (str,), "the stand file's path (a string)"),
+               ("command", (str,), "the command that wrote it (a string)"),
+               ("constraints", (dict,), "an object"),
+               ("constraints.feasible", (bool,), "true or false"),
+               ("constraints.stand", (str,), "the stand's name (a string)"),
+               ("constraints.worst_violation", (dict,), "an object {row: amount}"))
+
+
+def check_result_meta(data: dict, where) -> None:
+    """Check the types of the ``result.json`` fields playback reads.
+
+    Parameters
+    ----------
+    data : dict
+        The parsed ``result.json``.
+    where : str or pathlib.Path
+        The file, for messages.
+
+    Raises
+    ------
+    ResultFileError
+        Naming the file and the key (e.g. ``constraints.worst_violation``), what the
+        optimizer writes there and what the file holds.
+    """
+    def fail(key, expected, got):
+        return ResultFileError(f"{where}: {key}: expected {expected}, got {json.dumps(got)[:80]}")
+
+    for key, types, expected in META_FIELDS:
+        parent, _, leaf = key.rpartition(".")
+        table = data.get(parent) if parent else data
+        if not isinstance(table, dict) or table.get(leaf) is None:
+            continue
+        v = table[leaf]
+        if not isinstance(v, types) or (bool not in types and isinstance(v, bool)):
+            raise fail(key, expected, v)
+    worst = (data.get("constraints") or {}).get("worst_violation") or {}
+    for row, amount in worst.items():
+        if amount is not None and (isinstance(amount, bool) or not isinstance(amount, _NUMBER)):
+            raise fail(f"constraints.worst_violation.{row}", "a number", amount)
 
 
 def load_result(path: str | Path) -> PlaybackResult:
