@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from vitraj.playback.cli import play_main
-from vitraj.playback.provenance import MismatchError, resolve_stand, stand_candidates
+from vitraj.playback.provenance import MismatchError, locate_stand, resolve_stand, stand_candidates
 from vitraj.playback.synthetic import write_synthetic_arm_result, write_synthetic_result
 
 from .test_playback_sim import BENCH, ROOT
@@ -310,10 +310,53 @@ def test_stand_path_resolution(tmp_path, monkeypatch):
     # a stand file kept with the result wins
     (res / "stand_bench.toml").write_text(BENCH.read_text())
     assert resolve_stand(meta, res, res / "result.npz") == res / "stand_bench.toml"
-    # an absolute path is taken as it is
-    assert stand_candidates(str(BENCH), res) == [BENCH]
+    # an absolute path is tried first, as it is
+    assert stand_candidates(str(BENCH), res)[0] == BENCH
     with pytest.raises(MismatchError, match="not found"):
         resolve_stand({"stand": str(tmp_path / "gone.toml")}, res, res / "result.npz")
+
+
+def test_a_moved_result_finds_its_stand_by_file_name(tmp_path, monkeypatch):
+    """result.json records the absolute path the optimizer used, on another machine: play
+    looks for that file name next to the result, in the current directory and in models/
+    (docs/playback.md §3), and takes only a file holding the stand the result records."""
+    res = tmp_path / "res"
+    res.mkdir()
+    monkeypatch.chdir(tmp_path)
+    gone = "/home/alice/rig/stand_bench.toml"
+    meta = {"stand": gone, "constraints": {"stand": "bench-2string"}}
+    # beside the result
+    (res / "stand_bench.toml").write_text(BENCH.read_text())
+    loc = locate_stand(meta, res, res / "result.npz")
+    assert loc.path == res / "stand_bench.toml" and not loc.as_recorded
+    assert f"{gone}: not found" in loc.note and "stand 'bench-2string' as result.json records" in loc.note
+    # a file of that name holding another stand is passed over: the shipped one is taken
+    (res / "stand_bench.toml").write_text(BENCH.read_text().replace('name = "bench-2string"',
+                                                                    'name = "other-rig"', 1))
+    loc = locate_stand(meta, res, res / "result.npz")
+    assert loc.path.resolve() == BENCH.resolve()
+    assert "stand_bench.toml: holds stand 'other-rig'" in loc.note
+    # no file holds the recorded stand: refused, saying what was passed over
+    with pytest.raises(MismatchError, match=r"not found .*passed over .*holds stand 'bench-2string' "
+                                            r"\(the result's stand is 'alice-rig', constraints.stand\)"):
+        locate_stand({"stand": gone, "constraints": {"stand": "alice-rig"}}, res, res / "result.npz")
+    # the recorded path itself, when it is there
+    assert locate_stand({"stand": str(BENCH)}, res, res / "result.npz").as_recorded
+
+
+def test_play_uses_the_stand_beside_a_moved_result(tmp_path, capsys):
+    res = tmp_path / "res"
+    res.mkdir()
+    p = write_synthetic_result(res / "result.npz")
+    (res / "stand_bench.toml").write_text(BENCH.read_text())
+    (res / "result.json").write_text(json.dumps({"stand": "/home/alice/rig/stand_bench.toml",
+                                                 "constraints": {"stand": "bench-2string"}}))
+    rc = play_main([str(p), "--simulate", "--out", str(tmp_path / "run"), "--quiet", "--no-plot",
+                    "--no-rerun", "--max-misses", "50"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert f"warning: stand: using {res / 'stand_bench.toml'}" in err  # said even with --quiet
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["stand"] == str(res / "stand_bench.toml")
 
 
 def test_stand_loader_on_python_3_10_uses_tomli(monkeypatch):

@@ -135,7 +135,8 @@ def test_play_without_stand_uses_the_one_the_result_names(waving, tmp_path, monk
                     "--max-misses", "50"])
     text = capsys.readouterr().out
     assert rc == 0, text
-    assert f"stand: {ARM_STAND.resolve()} (named by the result's result.json)" in text
+    assert (f"stand: {ARM_STAND.resolve()} (named by the result's result.json; stand 'marionette-arm' "
+            "as result.json records (constraints.stand))") in text
     assert "model 'marionette_arm' matches the stand" in text
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "completed" and s["safe"] and Path_eq(s["stand"], ARM_STAND)

@@ -8,7 +8,9 @@
 
 Without ``--stand`` the stand is the one the result names (``"stand"`` in the
 ``result.json`` the optimizer writes next to ``result.npz``; see
-:func:`vitraj.playback.provenance.resolve_stand`).  A stand file that names its
+:func:`vitraj.playback.provenance.locate_stand`: the recorded path, else a file
+of that name next to the result, in the current directory or in ``models/`` that
+holds the stand the result records).  A stand file that names its
 model (``[stand] model``) refuses results of other models.
 
 ``--simulate`` plays on the simulated stand of the stand file's transport (a
@@ -205,7 +207,7 @@ def _write_summary(path: Path, summary: dict) -> bool:
 
 def _play_main(argv: list[str]) -> int:
     from .player import play
-    from .provenance import MismatchError, check_model, resolve_stand
+    from .provenance import MismatchError, check_model, locate_stand
     from .result import ResultFileError, load_result, load_result_meta
     from .stand import RateError, StandFileError, check_rate, load_stand
 
@@ -215,14 +217,17 @@ def _play_main(argv: list[str]) -> int:
         result = load_result(a.result)
         meta = load_result_meta(a.result)
         result_dir = Path(result.path).parent
-        stand_path = Path(a.stand) if a.stand else resolve_stand(meta, result_dir, result.path)
-        if not a.stand:
-            say(f"stand: {stand_path} (named by the result's result.json)")
+        found = None if a.stand else locate_stand(meta, result_dir, result.path)
+        stand_path = Path(a.stand) if a.stand else found.path
         stand = load_stand(stand_path)
         model_note = check_model(stand, result, meta, result_dir)
         rate = check_rate(stand, stand.command_rate if a.rate is None else a.rate)
     except (StandFileError, ResultFileError, MismatchError, RateError) as e:
         raise UsageError(str(e)) from None
+    if found is not None and found.as_recorded:
+        say(f"stand: {stand_path} ({found.note})")
+    elif found is not None:  # not the file the optimizer used: say so even with --quiet
+        print(f"vitraj play: warning: stand: using {stand_path} ({found.note})", file=sys.stderr)
     say(model_note)
     cons = meta.get("constraints") if isinstance(meta, dict) else None
     if isinstance(cons, dict) and cons.get("feasible") is False:  # optimize said so and exited 1

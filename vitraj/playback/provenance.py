@@ -5,7 +5,10 @@ The optimizer writes ``result.json`` next to ``result.npz`` with ``model``
 (path of the stand file it kept the inputs within, or null).  Playback uses
 them to
 
-* find the stand when ``vitraj play`` is given none (:func:`resolve_stand`);
+* find the stand when ``vitraj play`` is given none (:func:`locate_stand`: the
+  recorded path, else a file of that name next to the result, in the current
+  directory or in ``models/``, holding the stand of the name the result records
+  in ``constraints.stand``);
 * refuse a result of another model than the one the stand file names in
   ``[stand] model`` (:func:`check_model`), and a result whose kinematic
   variables are not exactly the stand's axes' ``drives``.
@@ -15,8 +18,10 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
+from typing import NamedTuple
 
-__all__ = ["MismatchError", "result_model_name", "check_model", "resolve_stand", "stand_candidates"]
+__all__ = ["MismatchError", "result_model_name", "check_model", "locate_stand", "resolve_stand",
+           "recorded_stand_name", "stand_candidates", "StandLocation"]
 
 
 class MismatchError(ValueError):
@@ -115,15 +120,18 @@ def check_model(stand, result, meta: dict | None, result_dir: Path) -> str:
 def stand_candidates(named: str, result_dir: Path) -> list[Path]:
     """Where a stand path recorded in ``result.json`` may be, in the order tried.
 
-    An absolute path is taken as it is.  A relative one is tried next to the
-    result (a stand file kept with it), then relative to the current
-    directory (where the optimizer ran, typically), then by its file name in
-    the shipped ``models/`` folder.
+    A relative path is tried next to the result (as recorded, then by its file
+    name: a stand file kept with it), then relative to the current directory
+    (where the optimizer ran, typically), then by its file name in the shipped
+    ``models/`` folder.  An absolute path is tried as it is, then by its file
+    name next to the result, in the current directory and in ``models/`` (a
+    result moved to another machine, with its stand file beside it).
     """
     p = Path(named)
     if p.is_absolute():
-        return [p]
-    out = [result_dir / p, result_dir / p.name, Path.cwd() / p, _models_dir() / p.name]
+        out = [p, result_dir / p.name, Path.cwd() / p.name, _models_dir() / p.name]
+    else:
+        out = [result_dir / p, result_dir / p.name, Path.cwd() / p, _models_dir() / p.name]
     seen, uniq = set(), []
     for c in out:
         k = str(c.resolve()) if c.exists() else str(c)
@@ -133,15 +141,51 @@ def stand_candidates(named: str, result_dir: Path) -> list[Path]:
     return uniq
 
 
-def resolve_stand(meta: dict | None, result_dir: Path, result_path) -> Path:
-    """The stand file a result names (for ``vitraj play RESULT`` without ``--stand``).
+def recorded_stand_name(meta: dict | None) -> str | None:
+    """The ``[stand] name`` of the stand the result was optimized for, as ``result.json``
+    records it (``constraints.stand``), or None if it records none."""
+    cons = meta.get("constraints") if isinstance(meta, dict) else None
+    name = cons.get("stand") if isinstance(cons, dict) else None
+    return name if isinstance(name, str) and name else None
+
+
+class StandLocation(NamedTuple):
+    """Where :func:`locate_stand` found a result's stand file."""
+
+    path: Path
+    #: which file was used and why, for messages
+    note: str
+    #: the path ``result.json`` records (else a file of that name found elsewhere)
+    as_recorded: bool
+
+
+def locate_stand(meta: dict | None, result_dir: Path, result_path) -> StandLocation:
+    """The stand file a result names, and a note on how it was found.
+
+    The candidates of :func:`stand_candidates` are tried in order; the first
+    regular file that loads as a stand file and, if ``result.json`` records the
+    stand's name (``constraints.stand``), holds a stand of that name is taken.
+    A file of another stand, or one that does not load, is passed over (the
+    error says why, if no candidate is taken).  The caller still checks the
+    stand against the result's model (:func:`check_model`) and the preflight
+    checks the result against the stand's limits.
+
+    Returns
+    -------
+    StandLocation
+        The file, a note on which file was used and why (e.g. that the recorded
+        path was not found and the file of that name next to the result was
+        used), and whether it is the recorded path.
 
     Raises
     ------
     MismatchError
         If ``result.json`` is missing, names no stand, or names one that
-        cannot be found (the message says where it looked).
+        cannot be found (the message says where it looked and what it passed over).
     """
+    from .stand import StandFileError, load_stand
+
+    src = result_dir / "result.json"
     if meta is None:
         raise MismatchError(f"{result_path}: no result.json next to it to name a stand; "
                             "give --stand FILE")
@@ -149,13 +193,46 @@ def resolve_stand(meta: dict | None, result_dir: Path, result_path) -> Path:
     if named is None or named == "":
         how = ("a simulation, which no stand limits" if meta.get("command") == "simulate"
                else "optimized with no stand (--stand none)")
-        raise MismatchError(f"{result_dir / 'result.json'}: stand: the result names no stand ({how}); "
+        raise MismatchError(f"{src}: stand: the result names no stand ({how}); "
                             "give --stand FILE")
     if not isinstance(named, str):
-        raise MismatchError(f"{result_dir / 'result.json'}: stand: expected a path, got {named!r}")
+        raise MismatchError(f"{src}: stand: expected a path, got {named!r}")
+    want = recorded_stand_name(meta)
     cands = stand_candidates(named, result_dir)
-    for c in cands:
-        if c.is_file():
-            return c
-    raise MismatchError(f"{result_dir / 'result.json'}: stand: {named!r} not found (looked at "
-                        f"{', '.join(str(c) for c in cands)}); give --stand FILE")
+    passed: list[str] = []  # why each candidate before the one taken was not taken
+    for i, c in enumerate(cands):
+        if not c.is_file():
+            passed.append(f"{c}: not found")
+            continue
+        try:
+            stand = load_stand(c)
+        except StandFileError as e:
+            passed.append(f"{c}: does not load ({e})")
+            continue
+        if want is not None and stand.name != want:
+            passed.append(f"{c}: holds stand {stand.name!r}")
+            continue
+        checked = (f"stand {want!r} as result.json records (constraints.stand)" if want is not None
+                   else "result.json records no stand name (constraints.stand): not checked")
+        if i == 0:
+            return StandLocation(c, f"named by the result's result.json; {checked}", True)
+        return StandLocation(c, f"result.json names {named!r}; {'; '.join(passed)}; {checked}",
+                             False)
+    looked = ", ".join(str(c) for c in cands)
+    other = [r for r in passed if not r.endswith(": not found")]
+    raise MismatchError(f"{src}: stand: {named!r} not found (looked at {looked})"
+                        + (f"; passed over {'; '.join(other)}" if other else "")
+                        + (f" (the result's stand is {want!r}, constraints.stand)" if other and want else "")
+                        + "; give --stand FILE")
+
+
+def resolve_stand(meta: dict | None, result_dir: Path, result_path) -> Path:
+    """The stand file a result names (for ``vitraj play RESULT`` without ``--stand``);
+    :func:`locate_stand` without its note.
+
+    Raises
+    ------
+    MismatchError
+        As :func:`locate_stand`.
+    """
+    return locate_stand(meta, result_dir, result_path).path
