@@ -236,7 +236,10 @@ def test_sigint_turns_torque_off(tmp_path):
 
 
 def test_wrong_servo_model_is_refused_before_enabling(tmp_path):
-    text = DXL_STAND.read_text().replace('servo_model = "XM430-W210"', 'servo_model = "XM430-W350"')
+    # W350s at speeds they can do (46 rev/min: 0.9 m/s on the carriage, 0.6 m/s on the winch)
+    text = (DXL_STAND.read_text().replace('servo_model = "XM430-W210"', 'servo_model = "XM430-W350"')
+            .replace("velocity_max = 1.2", "velocity_max = 0.9")
+            .replace("velocity_max = 0.8", "velocity_max = 0.6"))
     other = tmp_path / "stand_w350.toml"
     other.write_text(text)
     with SimulatedBus(DXL_STAND, tmp_path / "bus.jsonl") as sim:  # the bus has W210s
@@ -293,3 +296,30 @@ def test_velocity_and_current_units():
 
     assert effort_from_raw(100, SERVO_MODELS["XM430-W210"]) == pytest.approx(0.269)
     assert effort_from_raw(-500, SERVO_MODELS["XL430-W250"]) == pytest.approx(-0.5)  # load
+
+
+def test_simulated_servo_turns_no_faster_than_its_model():
+    """A servo in position control turns as fast as its motor can, whatever the stand file's
+    velocity_max: the simulated XM430-W210 is capped at its no-load 77 rev/min, so a stand
+    geared so that velocity_max needs more (gearing 3 instead of 1/3, which the loader
+    refuses) lags behind in the simulator too."""
+    from vitraj.playback.dxlsim import Bus
+    from vitraj.playback.dxltable import SERVO_MODELS
+
+    cap = SERVO_MODELS["XM430-W210"].max_counts_per_s
+    assert cap == pytest.approx(77 * 4096 / 60)
+    shipped = load_stand(DXL_STAND)
+    ax = shipped.axes[0]
+    wrong = dataclasses.replace(shipped, axes=(dataclasses.replace(ax, gearing=3.0),) + shipped.axes[1:])
+    # the stand file's own figures: 1.69 m/s without load at 1:3, 0.188 m/s at 3:1
+    for stand, top in ((shipped, 1.693), (wrong, 0.188)):
+        bus = Bus(stand)
+        s = bus.servos[1]
+        s.set_torque(1, "test")
+        s.goal = s.p + 1e6  # far away: the servo runs at its top speed
+        p0 = s.p
+        for k in range(500):
+            s.step(1e-3, k * 1e-3)
+        speed = (s.p - p0) / 0.5
+        assert speed == pytest.approx(cap, rel=1e-9)
+        assert speed / abs(stand.axes[0].counts_per_metre) == pytest.approx(top, abs=1e-3)

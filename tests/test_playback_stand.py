@@ -79,3 +79,37 @@ def test_missing_and_invalid_toml_files(tmp_path):
     bad.write_text("[stand\nname=1")
     with pytest.raises(StandFileError, match=r"bad\.toml: <toml>: invalid TOML"):
         load_stand(bad)
+
+
+DXL = ROOT / "models" / "stand_dynamixel_arm.toml"
+
+
+def dxl_data():
+    with open(DXL, "rb") as f:
+        return tomllib.load(f)
+
+
+def test_dynamixel_axis_faster_than_its_servo_is_refused():
+    """velocity_max must not need more than the servo model's no-load speed (XM430-W210:
+    77 rev/min at 12 V, e-Manual): gearing 3 instead of 1/3 asks 491 rev/min."""
+    from vitraj.playback.stand import servo_rpm
+
+    shipped = load_stand(DXL)
+    assert [round(servo_rpm(a), 1) for a in shipped.axes] == [54.6, 54.6]  # 71 % of 77
+    d = dxl_data()
+    d["axis"][0]["gearing"] = 3.0
+    with pytest.raises(StandFileError) as e:
+        parse_stand(d, "lab/stand_dxl.toml")
+    msg = str(e.value)
+    assert msg.startswith("lab/stand_dxl.toml: axis[0].velocity_max: axis 'carriage': 1.2 m/s needs "
+                          "491 rev/min of its XM430-W210 at gearing 3 and pulley_diameter 0.14 m, but "
+                          "the servo turns at most 77 rev/min"), msg
+    assert "at most 0.188 m/s at this gearing" in msg
+    d = dxl_data()
+    d["axis"][1]["velocity_max"] = 1.2  # winch: 81.9 rev/min
+    with pytest.raises(StandFileError, match=r"axis\[1\]\.velocity_max: axis 'winch': 1.2 m/s needs 82 rev/min"):
+        parse_stand(d, "lab/stand_dxl.toml")
+    d = dxl_data()
+    d["dynamixel"]["servo_model"] = "XM430-W350"  # 46 rev/min: the shipped speeds are too fast
+    with pytest.raises(StandFileError, match=r"axis\[0\]\.velocity_max: .*at most 46 rev/min"):
+        parse_stand(d, "lab/stand_dxl.toml")

@@ -27,7 +27,9 @@ subset of :mod:`vitraj.playback.dxltable` with the X-series access rules:
 
 Motion: with torque on, Present Position follows Goal Position as a
 first-order lag with ``[simulator] time_constant``, its speed clamped to the
-axis's ``velocity_max``, integrated at ``physics_rate``.  Present Velocity is
+servo model's no-load speed (:attr:`vitraj.playback.dxltable.ServoModel.no_load_rpm`:
+a real servo in position control turns as fast as its motor can, whatever the
+stand file's ``velocity_max``), integrated at ``physics_rate``.  Present Velocity is
 the finite-difference speed (0.229 rev/min units); Present Current is a
 placeholder proportional to the position error (``0.3 * (goal - present)``
 counts, clamped to the current limit): not a motor model.
@@ -88,7 +90,7 @@ class Servo:
     tau : float
         First-order time constant of the position response, s.
     vmax : float
-        Speed limit, counts/s.
+        Speed limit, counts/s (the model's no-load speed).
     """
 
     def __init__(self, dxl_id: int, model, baud: int, position: float, tau: float, vmax: float):
@@ -252,8 +254,7 @@ class Bus:
         x0 = np.array([sim.initial.get(a.name, mid[i]) for i, a in enumerate(stand.axes)])
         c0 = stand.to_counts(x0)
         self.servos = {a.servo_id: Servo(a.servo_id, model, stand.baud, float(c0[i]),
-                                         sim.time_constant,
-                                         a.velocity_max * abs(a.counts_per_metre))
+                                         sim.time_constant, model.max_counts_per_s)
                        for i, a in enumerate(stand.axes)}
         self.order = [a.servo_id for a in stand.axes]
         self.log = log

@@ -93,12 +93,27 @@ class ServoModel:
         Present Load there.
     load_unit : float or None
         Fraction of the maximum load per count of Present Load(126).
+    no_load_rpm : float
+        No-load speed of the output shaft at 12.0 V, rev/min (the e-Manual's
+        specification table [1]): the fastest the servo turns, unloaded.  A stand
+        axis may not ask for more (:func:`vitraj.playback.stand.parse_stand`) and
+        the bus simulator turns no faster (:mod:`vitraj.playback.dxlsim`).
+
+    References
+    ----------
+    .. [1] ROBOTIS e-Manual, X430 series, "Stall Torque" and "No-Load Speed"
+       (``emanual.robotis.com/docs/en/dxl/x/xm430-w210/``, ``.../xm430-w350/``,
+       ``.../xl430-w250/``): XM430-W210 70 / 77 / 95 rev/min at 11.1 / 12.0 /
+       14.8 V; XM430-W350 43 / 46 / 57 rev/min at 11.1 / 12.0 / 14.8 V;
+       XL430-W250 47 / 57 / 61 rev/min at 9.0 / 11.1 / 12.0 V.  No acceleration
+       is rated (it depends on the load's inertia), so none is checked.
     """
 
     name: str
     number: int
     current_unit: float | None = None
     load_unit: float | None = None
+    no_load_rpm: float = 0.0
 
     @property
     def effort_name(self) -> str:
@@ -109,11 +124,17 @@ class ServoModel:
         """Present Current in A, or Present Load as a fraction, from its count."""
         return raw * (self.current_unit if self.current_unit is not None else self.load_unit)
 
+    @property
+    def max_counts_per_s(self) -> float:
+        """The no-load speed in position counts per second (4096 per revolution)."""
+        return self.no_load_rpm * COUNTS_PER_REV / 60.0
 
+
+#: No-load speeds at 12.0 V (ServoModel.no_load_rpm, e-Manual).
 SERVO_MODELS = {m.name: m for m in (
-    ServoModel("XM430-W210", 1030, current_unit=2.69e-3),
-    ServoModel("XM430-W350", 1020, current_unit=2.69e-3),
-    ServoModel("XL430-W250", 1060, load_unit=1e-3),
+    ServoModel("XM430-W210", 1030, current_unit=2.69e-3, no_load_rpm=77.0),
+    ServoModel("XM430-W350", 1020, current_unit=2.69e-3, no_load_rpm=46.0),
+    ServoModel("XL430-W250", 1060, load_unit=1e-3, no_load_rpm=61.0),
 )}
 
 

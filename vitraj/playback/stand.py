@@ -68,7 +68,11 @@ a typo cannot silently drop a limit)::
     tracking_tolerance = 0.02       # m, > 0, |commanded - measured| allowed
     home = 0.5                      # optional, m, where ramp-out parks the axis
     servo_id = 1                    # transport "dynamixel" only (required there):
-                                    #   the servo's ID, 0..252, unique
+                                    #   the servo's ID, 0..252, unique; there
+                                    #   velocity_max may need at most the servo
+                                    #   model's no-load speed (dxltable.ServoModel.
+                                    #   no_load_rpm): velocity_max * gearing * 60
+                                    #   / (pi * pulley_diameter) rev/min
 
     [dynamixel]                     # required with transport = "dynamixel"
     servo_model = "XM430-W210"      # X-series model of every servo (checked by ping;
@@ -117,6 +121,7 @@ __all__ = [
     "parse_stand",
     "read_toml",
     "check_rate",
+    "servo_rpm",
     "TRANSPORTS",
     "DYNAMIXEL_BAUDS",
 ]
@@ -463,6 +468,7 @@ def parse_stand(data: dict, path: str | Path = "<stand>") -> Stand:
             if ax.encoder_counts != 4096:
                 raise c.fail(f"{t}.encoder_counts", "must be 4096 for X-series servos "
                                                     f"(counts per output revolution), got {ax.encoder_counts}")
+            _check_servo_speed(c, t, ax, dxl.servo_model)
         elif ax.servo_id is not None:
             raise c.fail(f"{t}.servo_id", 'only allowed with [stand] transport = "dynamixel"')
         if ax.position_max <= ax.position_min:
@@ -575,6 +581,28 @@ def _parse_dynamixel(c: _Ctx, data: dict, baud: int, watchdog: float) -> Dynamix
         raise c.fail("stand.watchdog_timeout", f"must be within the servos' Bus Watchdog range "
                                                f"0.02..2.54 s, got {watchdog}")
     return cfg
+
+
+def servo_rpm(ax: Axis) -> float:
+    """Motor (servo output) speed, rev/min, that the axis's ``velocity_max`` needs:
+    ``velocity_max * gearing * 60 / (pi * pulley_diameter)``."""
+    return ax.velocity_max * ax.gearing * 60.0 / (math.pi * ax.pulley_diameter)
+
+
+def _check_servo_speed(c: _Ctx, t: str, ax: Axis, servo_model: str) -> None:
+    """Refuse an axis whose ``velocity_max`` needs more than its servo's no-load speed."""
+    from .dxltable import SERVO_MODELS
+
+    m = SERVO_MODELS[servo_model]
+    need = servo_rpm(ax)
+    if need > m.no_load_rpm:
+        vmax = m.no_load_rpm * math.pi * ax.pulley_diameter / (60.0 * ax.gearing)
+        raise c.fail(f"{t}.velocity_max",
+                     f"axis {ax.name!r}: {ax.velocity_max:g} m/s needs {need:.0f} rev/min of its "
+                     f"{servo_model} at gearing {ax.gearing:g} and pulley_diameter "
+                     f"{ax.pulley_diameter:g} m, but the servo turns at most {m.no_load_rpm:g} rev/min "
+                     f"(no load, 12 V): at most {vmax:.3g} m/s at this gearing (check gearing: servo "
+                     "revolutions per pulley revolution, e.g. 1/3 for a 1:3 step-up)")
 
 
 def check_for_model(stand: Stand, model_name: str, kinematic_names) -> None:
