@@ -113,3 +113,17 @@ def test_dynamixel_axis_faster_than_its_servo_is_refused():
     d["dynamixel"]["servo_model"] = "XM430-W350"  # 46 rev/min: the shipped speeds are too fast
     with pytest.raises(StandFileError, match=r"axis\[0\]\.velocity_max: .*at most 46 rev/min"):
         parse_stand(d, "lab/stand_dxl.toml")
+
+
+def test_default_baud_of_a_dynamixel_stand_is_a_dynamixel_rate():
+    """A Dynamixel stand without baud was refused for the line protocol's default
+    ("stand.baud: 921600 is not a Dynamixel ... baud rate", a value it never wrote)."""
+    from vitraj.playback.stand import DYNAMIXEL_BAUDS, DYNAMIXEL_DEFAULT_BAUD
+
+    d = dxl_data()
+    del d["stand"]["baud"]
+    assert parse_stand(d, "lab/stand_dxl.toml").baud == DYNAMIXEL_DEFAULT_BAUD == 1_000_000
+    assert DYNAMIXEL_DEFAULT_BAUD in DYNAMIXEL_BAUDS
+    b = bench_data()
+    b["stand"].pop("baud", None)
+    assert parse_stand(b, "lab/stand_x.toml").baud == 921600  # the line protocol's default

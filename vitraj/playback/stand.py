@@ -33,7 +33,10 @@ a typo cannot silently drop a limit)::
     [stand]
     name = "bench-stand"            # str
     command_rate = 100.0            # Hz, set-point rate of the real-time loop
-    baud = 921600                   # optional, serial baud rate (default 921600)
+    baud = 921600                   # optional, serial baud rate (default 921600;
+                                    #   1000000 with transport = "dynamixel", one
+                                    #   of DYNAMIXEL_BAUDS; X-series servos leave
+                                    #   the factory at 57600: set Baud Rate(8) = 3)
     watchdog_timeout = 0.1          # s, firmware stops motors after this silence
     feedback_timeout = 0.1          # optional, s without valid feedback -> fault
                                     #   (default: watchdog_timeout)
@@ -124,12 +127,17 @@ __all__ = [
     "servo_rpm",
     "TRANSPORTS",
     "DYNAMIXEL_BAUDS",
+    "DYNAMIXEL_DEFAULT_BAUD",
 ]
 
 TRANSPORTS = ("line", "dynamixel")
 #: Baud rates both an X-series servo (Baud Rate(8) values 0-6) and the SDK's
 #: PortHandler support.
 DYNAMIXEL_BAUDS = (9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000)
+#: ``[stand] baud`` of a Dynamixel stand that gives none: one tick's exchange with two
+#: servos (88 bytes) takes 0.88 ms (docs/playback.md §4); at the servos' factory 57600
+#: baud it would take 15 ms, more than a 100 Hz period.
+DYNAMIXEL_DEFAULT_BAUD = 1_000_000
 #: Extended Position Control Mode range of X-series servos, counts (+-256 rev).
 DYNAMIXEL_POSITION_RANGE = 1_048_575
 _MAX_STAND_FILE = 1 << 20
@@ -407,7 +415,6 @@ def parse_stand(data: dict, path: str | Path = "<stand>") -> Stand:
     c.table(st, "stand", _STAND_KEYS)
     name = c.get(st, "stand", "name", "str")
     rate = c.get(st, "stand", "command_rate", "float", positive=True)
-    baud = c.get(st, "stand", "baud", "int", default=921600, positive=True)
     wd = c.get(st, "stand", "watchdog_timeout", "float", positive=True)
     fb = c.get(st, "stand", "feedback_timeout", "float", default=wd, positive=True)
     kmiss = c.get(st, "stand", "max_consecutive_misses", "int", default=5, positive=True)
@@ -422,6 +429,8 @@ def parse_stand(data: dict, path: str | Path = "<stand>") -> Stand:
     if transport not in TRANSPORTS:
         raise c.fail("stand.transport", f"must be one of {', '.join(map(repr, TRANSPORTS))}, "
                                         f"got {transport!r}")
+    baud = c.get(st, "stand", "baud", "int", positive=True,
+                 default=DYNAMIXEL_DEFAULT_BAUD if transport == "dynamixel" else 921600)
     model = c.get(st, "stand", "model", "str", default=None)
     lag = c.get(st, "stand", "drive_time_constant", "float", default=0.0)
     if lag < 0:
