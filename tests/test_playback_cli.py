@@ -43,15 +43,17 @@ def test_simulated_run_writes_all_outputs(tmp_path, capsys):
     assert re.search(r"/playback/optimized/x1 rows=51 ", summary)
 
 
-def test_dry_run_never_opens_the_port(tmp_path, capsys):
+@pytest.mark.parametrize("port", [["--port", "/dev/does-not-exist"], []], ids=["with --port", "alone"])
+def test_dry_run_never_opens_the_port(tmp_path, capsys, port):
     res = write_synthetic_result(tmp_path / "result.npz", duration=1.0, dt=0.02,
                                  shapes={"x1": (0.0, 0.05, 1), "x2": (0.0, -0.05, 1)})
     out = tmp_path / "dry"
-    rc = play_main([str(res), "--stand", str(BENCH), "--port", "/dev/does-not-exist", "--dry-run",
+    rc = play_main([str(res), "--stand", str(BENCH), *port, "--dry-run",
                     "--out", str(out), "--no-rerun", "--no-plot", "--max-misses", "50"])
     text = capsys.readouterr().out
     assert rc == 0
-    assert "dry run: /dev/does-not-exist is not opened" in text
+    assert ("dry run: /dev/does-not-exist is not opened" if port
+            else "dry run: rehearsing on the simulated stand") in text
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "completed" and s["port"].startswith("/dev/pts/")
     assert not (out / "playback.rrd").exists() and not (out / "playback.png").exists()
@@ -80,10 +82,26 @@ def test_exit_codes_for_bad_input_and_refusal(tmp_path, capsys):
 def test_port_and_simulate_are_exclusive_and_required(capsys):
     assert play_main(["r.npz", "--stand", "s.toml"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "one of the arguments --port --simulate is required" in err
+    assert err.count("\n") == 1 and "one of the arguments --port --simulate --dry-run is required" in err
     assert play_main(["r.npz", "--stand", "s.toml", "--port", "/dev/x", "--simulate"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not allowed with argument" in err
+
+
+def test_a_port_that_cannot_be_opened_acknowledged_nothing(tmp_path, capsys):
+    res = write_synthetic_result(tmp_path / "result.npz", duration=1.0, dt=0.02,
+                                 shapes={"x1": (0.0, 0.05, 1), "x2": (0.0, -0.05, 1)})
+    out = tmp_path / "run"
+    rc = play_main([str(res), "--stand", str(BENCH), "--port", str(tmp_path / "ttyNONE"),
+                    "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 4
+    assert err.count("\n") == 1 and err.startswith(f"aborted: port: cannot open {tmp_path / 'ttyNONE'}")
+    # it said "stand safe (acknowledged): port never opened"
+    assert err.endswith("; port never opened, nothing was sent\n") and "acknowledged" not in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["port_opened"] is False and s["ticks_sent"] == 0
+    assert s["shutdown"] == ["port never opened, nothing was sent"]
 
 
 def test_module_entry_point_help():

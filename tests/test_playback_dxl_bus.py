@@ -218,7 +218,7 @@ def test_sigint_turns_torque_off(tmp_path):
         err = host.stderr.read()
     ev, summary = sim.events(), sim.summary()
     assert rc == 130, err
-    assert err.count("\n") == 1 and err.startswith("interrupted: ")
+    assert err.count("\n") == 1 and err.startswith("interrupted: by SIGINT (Ctrl-C); stand safe (acknowledged): ")
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "interrupted" and s["safe"] is True
     assert s["shutdown"] == ["X: acknowledged", "D: acknowledged"]

@@ -99,21 +99,25 @@ def _wait_for_cmd_lines(path, n, proc, timeout=20.0):
     raise AssertionError("host did not start playing")
 
 
-def test_sigint_stops_and_disables(tmp_path):
+@pytest.mark.parametrize("sig, reason", [(signal.SIGINT, "by SIGINT (Ctrl-C)"),
+                                         (signal.SIGTERM, "by SIGTERM")], ids=["SIGINT", "SIGTERM"])
+def test_sigint_stops_and_disables(tmp_path, sig, reason):
     result = write_synthetic_result(tmp_path / "result.npz", duration=4.0)
     out = tmp_path / "out"
     with SimulatedStand(BENCH, tmp_path / "sim.jsonl") as sim:
         host = _host(tmp_path, sim.port, result, out)
         _wait_for_cmd_lines(out / "recording.jsonl", 80, host)
         sent_before = (out / "recording.jsonl").read_text().count('"type":"cmd"')
-        host.send_signal(signal.SIGINT)  # a real SIGINT, as from Ctrl-C
+        host.send_signal(sig)  # a real SIGINT, as from Ctrl-C, or SIGTERM
         rc = host.wait(10)
         err = host.stderr.read()
         time.sleep(0.15)
     ev, summary = sim.events(), sim.summary()
     assert rc == 130, err
+    # it said "interrupted: interrupted ()"
+    assert err == f"interrupted: {reason}; stand safe (acknowledged): X: acknowledged; D: acknowledged\n"
     s = json.loads((out / "summary.json").read_text())
-    assert s["status"] == "interrupted" and s["safe"] is True
+    assert s["status"] == "interrupted" and s["safe"] is True and s["reason"] == reason
     assert s["shutdown"] == ["X: acknowledged", "D: acknowledged"]
     kinds = received_kinds(ev)
     assert kinds[-2:] == ["X", "D"]

@@ -1,8 +1,8 @@
-"""Command line: ``vitraj play RESULT [--stand STAND] (--port DEV | --simulate) ...``.
+"""Command line: ``vitraj play RESULT [--stand STAND] (--port DEV | --simulate | --dry-run) ...``.
 
 :func:`play_main` implements the subcommand (also ``python -m vitraj.playback``)::
 
-    vitraj play RESULT [--stand STAND] (--port DEV | --simulate)
+    vitraj play RESULT [--stand STAND] (--port DEV | --simulate | --dry-run)
                 [--closed-loop] [--dry-run] [--out DIR] [--quiet]
                 [--rate HZ] [--no-rerun] [--no-plot] [--rt-priority N] [--max-misses K]
 
@@ -17,7 +17,8 @@ model (``[stand] model``) refuses results of other models.
 separate process on a pty, same serial path as a real port: the line-protocol
 firmware, or a bus of Dynamixel servos driven through ``dynamixel-sdk``).
 ``--dry-run`` runs the preflight and rehearses the whole playback on the
-simulated stand; the port named by ``--port`` is never opened.  Outputs in
+simulated stand; the port named by ``--port`` (which it does not need) is never
+opened.  Outputs in
 ``--out`` (default ``out/playback/<timestamp>``; a directory that already holds
 a playback run is refused, never overwritten): ``recording.jsonl`` (flushed per
 line), ``recording.npz``, ``playback.rrd`` (rerun, ``playback_time`` timeline),
@@ -89,13 +90,14 @@ def build_parser(prog: str = "vitraj play") -> argparse.ArgumentParser:
     ap.add_argument("result", help="result.npz written by the optimizer, or its directory")
     ap.add_argument("--stand", help="stand file (TOML, see models/stand_*.toml); default: the "
                                     "stand named in the result's result.json")
-    tgt = ap.add_mutually_exclusive_group(required=True)
+    tgt = ap.add_mutually_exclusive_group()  # one of --port, --simulate, --dry-run: checked after
     tgt.add_argument("--port", help="serial device of the stand, e.g. /dev/ttyUSB0")
     tgt.add_argument("--simulate", action="store_true", help="play on the simulated stand")
     ap.add_argument("--closed-loop", action="store_true",
                     help="apply the result's gains u = U + K (X - xhat)")
     ap.add_argument("--dry-run", action="store_true",
-                    help="preflight and rehearse on the simulated stand; never open --port")
+                    help="preflight and rehearse on the simulated stand; never open --port "
+                         "(which it does not need)")
     ap.add_argument("--out", help="output directory (default out/playback/<timestamp>)")
     ap.add_argument("--quiet", action="store_true", help="print only errors")
     ap.add_argument("--rate", type=_rate, help="command rate, Hz (default: the stand's)")
@@ -212,6 +214,8 @@ def _play_main(argv: list[str]) -> int:
     from .stand import RateError, StandFileError, check_rate, load_stand
 
     a = build_parser().parse_args(argv)
+    if not (a.port or a.simulate or a.dry_run):
+        raise UsageError("one of the arguments --port --simulate --dry-run is required (see --help)")
     say = (lambda *_: None) if a.quiet else (lambda *m: print(*m, flush=True))
     try:
         result = load_result(a.result)
@@ -247,6 +251,8 @@ def _play_main(argv: list[str]) -> int:
     if a.simulate or a.dry_run:
         if a.dry_run and a.port:
             say(f"dry run: {a.port} is not opened; rehearsing on the simulated stand")
+        elif a.dry_run:
+            say("dry run: rehearsing on the simulated stand")
         sim = _simulator(stand, stand_path, out)
         try:
             port = sim.start()
@@ -262,7 +268,7 @@ def _play_main(argv: list[str]) -> int:
         if sim is not None:
             sim_summary = sim.stop()
     summary = {"status": oc.status, "reason": oc.reason, "ticks_sent": oc.ticks_sent,
-               "safe": oc.safe, "shutdown": oc.shutdown,
+               "safe": oc.safe, "port_opened": oc.port_opened, "shutdown": oc.shutdown,
                "stats": oc.stats.as_dict() if oc.stats else None,
                "port": port, "simulated": sim is not None, "stand": str(stand_path),
                "transport": stand.transport, "rate": rate, "model_check": model_note,
@@ -290,9 +296,10 @@ def _play_main(argv: list[str]) -> int:
                   + (f"; {len(errs) - 1} later write(s) failed too, see summary.json)"
                      if len(errs) > 1 else ")") if errs else "")
     if oc.status not in ("completed", "refused"):
-        print(f"{oc.status}: {oc.reason}; stand {'safe (acknowledged)' if oc.safe else 'NOT confirmed safe'}: "
-              f"{'; '.join(oc.shutdown)}" + (f"; {incomplete}" if incomplete else ""),
-              file=sys.stderr)
+        state = ("" if not oc.port_opened  # nothing was sent: nothing to acknowledge
+                 else "stand safe (acknowledged): " if oc.safe else "stand NOT confirmed safe: ")
+        print(f"{oc.status}: {oc.reason}; {state}{'; '.join(oc.shutdown)}"
+              + (f"; {incomplete}" if incomplete else ""), file=sys.stderr)
     elif incomplete:
         print(f"vitraj play: warning: {incomplete}", file=sys.stderr)
     say(f"outputs in {out}")

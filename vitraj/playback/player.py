@@ -66,6 +66,8 @@ from .transport import TransportError
 __all__ = ["PlaybackFault", "PlaybackOutcome", "play", "EXIT_CODES"]
 
 EXIT_CODES = {"completed": 0, "refused": 3, "aborted": 4, "interrupted": 130}
+#: The shutdown's account when the port could not be opened.
+NEVER_OPENED = "port never opened, nothing was sent"
 
 
 class PlaybackFault(RuntimeError):
@@ -91,7 +93,10 @@ class PlaybackOutcome:
     recording_npz : pathlib.Path or None
     plan : Plan or None
     safe : bool
-        The stand acknowledged the final stop/disable.
+        The stand acknowledged the final stop/disable, or the port was never
+        opened (``port_opened`` false: nothing was sent).
+    port_opened : bool
+        The driver opened the port (before that, not a byte is sent).
     shutdown : list of str
         What the shutdown did.
     recording_errors : list of str
@@ -108,6 +113,7 @@ class PlaybackOutcome:
     recording_npz: Path | None = None
     plan: Plan | None = None
     safe: bool = False
+    port_opened: bool = False
     shutdown: list = field(default_factory=list)
     recording_errors: list = field(default_factory=list)
     tracking_margin: float | None = None
@@ -197,13 +203,14 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
     old_term = None
 
     def _on_term(signum, frame):  # noqa: ARG001
-        raise _Interrupted(f"signal {signum}")
+        raise _Interrupted(signal.Signals(signum).name)
 
     if main_thread:
         old_term = signal.signal(signal.SIGTERM, _on_term)
     try:
         # -- 2. handshake and plan -----------------------------------------
         driver = open_driver(stand, port)
+        outcome.port_opened = True
         rec.event("open", port=port, transport=stand.transport)
         fb0 = driver.status()
         if len(fb0.counts) != stand.n_axes:
@@ -332,8 +339,10 @@ def play(result: PlaybackResult, stand: Stand, port: str, out_dir, *,
         outcome.status, outcome.reason = "aborted", f"port: {e}"
     except RecordingError as e:
         outcome.status, outcome.reason = "aborted", f"recording: {e}"
-    except (KeyboardInterrupt, _Interrupted) as e:
-        outcome.status, outcome.reason = "interrupted", f"interrupted ({e or 'SIGINT'})"
+    except KeyboardInterrupt:
+        outcome.status, outcome.reason = "interrupted", "by SIGINT (Ctrl-C)"
+    except _Interrupted as e:
+        outcome.status, outcome.reason = "interrupted", f"by {e}"
     except Exception as e:  # noqa: BLE001 - any other fault must still stop the stand
         outcome.status, outcome.reason = "aborted", f"internal error: {type(e).__name__}: {e}"
     finally:
@@ -387,8 +396,8 @@ def _shutdown(driver: StandDriver | None, outcome: PlaybackOutcome, stopped: boo
     failed); returns the events to record, ``(t_mono, cmd, acked, error)`` each.
     """
     events: list[tuple] = []
-    if driver is None:
-        outcome.shutdown.append("port never opened")
+    if driver is None:  # the drivers send nothing before they have opened the port
+        outcome.shutdown.append(NEVER_OPENED)
         outcome.safe = not enabled
         return events
     ok = False
