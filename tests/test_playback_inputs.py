@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from vitraj.playback.cli import play_main
-from vitraj.playback.provenance import MismatchError, resolve_stand, stand_candidates
+from vitraj.playback.provenance import MismatchError, locate_stand, resolve_stand, stand_candidates
 from vitraj.playback.synthetic import write_synthetic_arm_result, write_synthetic_result
 
 from .test_playback_sim import BENCH, ROOT
@@ -109,6 +109,14 @@ def bad_result_json(tmp):
     return [str(p), "--stand", str(BENCH), "--simulate"]
 
 
+def result_json_field(meta: dict):
+    def make(tmp):
+        p = _good(tmp)
+        (tmp / "result.json").write_text(json.dumps(meta))
+        return [str(p), "--stand", str(BENCH), "--simulate"]
+    return make
+
+
 def options(*extra):
     def make(tmp):
         return [str(_good(tmp)), "--stand", str(BENCH), "--simulate", *extra]
@@ -125,6 +133,13 @@ def out_holds_a_run(tmp):
     run.mkdir()
     (run / "recording.jsonl").write_text("precious\n")
     return options("--out", str(run))(tmp)
+
+
+def out_holds_a_run_behind_dotdot(tmp):
+    """``--out missing/../earlier``: ``missing`` does not exist, so the path as given does
+    not exist either until ``mkdir -p`` creates ``missing``; it names ``earlier``."""
+    out_holds_a_run(tmp)
+    return options("--out", str(tmp / "missing" / ".." / "earlier"))(tmp)
 
 
 def no_stand_no_result_json(tmp):
@@ -191,6 +206,18 @@ CASES = [
     ("result: directory without result.npz", result_dir_without_npz,
      "result.npz: not found"),
     ("result: bad result.json", bad_result_json, "result.json: not a readable JSON file"),
+    ("result.json: worst_violation a list",
+     result_json_field({"constraints": {"feasible": False, "worst_violation": [1, 2]}}),
+     "result.json: constraints.worst_violation: expected an object {row: amount}, got [1, 2]"),
+    ("result.json: a violation not a number",
+     result_json_field({"constraints": {"feasible": False, "worst_violation": {"L1 >= 0.1": "x"}}}),
+     "result.json: constraints.worst_violation.L1 >= 0.1: expected a number, got \"x\""),
+    ("result.json: feasible a string", result_json_field({"constraints": {"feasible": "no"}}),
+     "result.json: constraints.feasible: expected true or false, got \"no\""),
+    ("result.json: constraints a list", result_json_field({"constraints": []}),
+     "result.json: constraints: expected an object, got []"),
+    ("result.json: model_hash a number", result_json_field({"model_hash": 5}),
+     "result.json: model_hash: expected the model file's SHA-256 (a string), got 5"),
     # option values
     ("--rate nan", options("--rate", "nan"), "--rate: must be a finite number > 0 Hz"),
     ("--rate -5", options("--rate", "-5"), "--rate: must be a finite number > 0 Hz"),
@@ -204,6 +231,8 @@ CASES = [
     ("--out a file", out_is_a_file, "exists and is not a directory"),
     ("--out ''", options("--out", ""), "--out: empty path"),
     ("--out holds a run", out_holds_a_run, "already holds a playback run (recording.jsonl)"),
+    ("--out missing/../run", out_holds_a_run_behind_dotdot,
+     "earlier: already holds a playback run (recording.jsonl)"),
     ("unknown option", options("--bogus"), "unrecognized arguments: --bogus"),
     # a result and a stand that do not belong together
     ("no --stand, no result.json", no_stand_no_result_json,
@@ -241,6 +270,11 @@ def test_nothing_of_the_users_is_touched(tmp_path, capsys):
     afile.write_text("mine")
     assert play_main(options("--out", str(afile))(tmp_path)) == 2
     assert afile.read_text() == "mine"
+    # the same run named through a directory that does not exist: still refused, and
+    # that directory is not created
+    assert play_main(options("--out", str(tmp_path / "nope" / ".." / "earlier"))(tmp_path)) == 2
+    assert (run / "recording.jsonl").read_text() == "precious\n"
+    assert sorted(os.listdir(run)) == ["recording.jsonl"] and not (tmp_path / "nope").exists()
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root reads files whatever their mode")
@@ -276,10 +310,53 @@ def test_stand_path_resolution(tmp_path, monkeypatch):
     # a stand file kept with the result wins
     (res / "stand_bench.toml").write_text(BENCH.read_text())
     assert resolve_stand(meta, res, res / "result.npz") == res / "stand_bench.toml"
-    # an absolute path is taken as it is
-    assert stand_candidates(str(BENCH), res) == [BENCH]
+    # an absolute path is tried first, as it is
+    assert stand_candidates(str(BENCH), res)[0] == BENCH
     with pytest.raises(MismatchError, match="not found"):
         resolve_stand({"stand": str(tmp_path / "gone.toml")}, res, res / "result.npz")
+
+
+def test_a_moved_result_finds_its_stand_by_file_name(tmp_path, monkeypatch):
+    """result.json records the absolute path the optimizer used, on another machine: play
+    looks for that file name next to the result, in the current directory and in models/
+    (docs/playback.md §3), and takes only a file holding the stand the result records."""
+    res = tmp_path / "res"
+    res.mkdir()
+    monkeypatch.chdir(tmp_path)
+    gone = "/home/alice/rig/stand_bench.toml"
+    meta = {"stand": gone, "constraints": {"stand": "bench-2string"}}
+    # beside the result
+    (res / "stand_bench.toml").write_text(BENCH.read_text())
+    loc = locate_stand(meta, res, res / "result.npz")
+    assert loc.path == res / "stand_bench.toml" and not loc.as_recorded
+    assert f"{gone}: not found" in loc.note and "stand 'bench-2string' as result.json records" in loc.note
+    # a file of that name holding another stand is passed over: the shipped one is taken
+    (res / "stand_bench.toml").write_text(BENCH.read_text().replace('name = "bench-2string"',
+                                                                    'name = "other-rig"', 1))
+    loc = locate_stand(meta, res, res / "result.npz")
+    assert loc.path.resolve() == BENCH.resolve()
+    assert "stand_bench.toml: holds stand 'other-rig'" in loc.note
+    # no file holds the recorded stand: refused, saying what was passed over
+    with pytest.raises(MismatchError, match=r"not found .*passed over .*holds stand 'bench-2string' "
+                                            r"\(the result's stand is 'alice-rig', constraints.stand\)"):
+        locate_stand({"stand": gone, "constraints": {"stand": "alice-rig"}}, res, res / "result.npz")
+    # the recorded path itself, when it is there
+    assert locate_stand({"stand": str(BENCH)}, res, res / "result.npz").as_recorded
+
+
+def test_play_uses_the_stand_beside_a_moved_result(tmp_path, capsys):
+    res = tmp_path / "res"
+    res.mkdir()
+    p = write_synthetic_result(res / "result.npz")
+    (res / "stand_bench.toml").write_text(BENCH.read_text())
+    (res / "result.json").write_text(json.dumps({"stand": "/home/alice/rig/stand_bench.toml",
+                                                 "constraints": {"stand": "bench-2string"}}))
+    rc = play_main([str(p), "--simulate", "--out", str(tmp_path / "run"), "--quiet", "--no-plot",
+                    "--no-rerun", "--max-misses", "50"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert f"warning: stand: using {res / 'stand_bench.toml'}" in err  # said even with --quiet
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["stand"] == str(res / "stand_bench.toml")
 
 
 def test_stand_loader_on_python_3_10_uses_tomli(monkeypatch):

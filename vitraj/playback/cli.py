@@ -1,21 +1,24 @@
-"""Command line: ``vitraj play RESULT [--stand STAND] (--port DEV | --simulate) ...``.
+"""Command line: ``vitraj play RESULT [--stand STAND] (--port DEV | --simulate | --dry-run) ...``.
 
 :func:`play_main` implements the subcommand (also ``python -m vitraj.playback``)::
 
-    vitraj play RESULT [--stand STAND] (--port DEV | --simulate)
+    vitraj play RESULT [--stand STAND] (--port DEV | --simulate | --dry-run)
                 [--closed-loop] [--dry-run] [--out DIR] [--quiet]
                 [--rate HZ] [--no-rerun] [--no-plot] [--rt-priority N] [--max-misses K]
 
 Without ``--stand`` the stand is the one the result names (``"stand"`` in the
 ``result.json`` the optimizer writes next to ``result.npz``; see
-:func:`vitraj.playback.provenance.resolve_stand`).  A stand file that names its
+:func:`vitraj.playback.provenance.locate_stand`: the recorded path, else a file
+of that name next to the result, in the current directory or in ``models/`` that
+holds the stand the result records).  A stand file that names its
 model (``[stand] model``) refuses results of other models.
 
 ``--simulate`` plays on the simulated stand of the stand file's transport (a
 separate process on a pty, same serial path as a real port: the line-protocol
 firmware, or a bus of Dynamixel servos driven through ``dynamixel-sdk``).
 ``--dry-run`` runs the preflight and rehearses the whole playback on the
-simulated stand; the port named by ``--port`` is never opened.  Outputs in
+simulated stand; the port named by ``--port`` (which it does not need) is never
+opened.  Outputs in
 ``--out`` (default ``out/playback/<timestamp>``; a directory that already holds
 a playback run is refused, never overwritten): ``recording.jsonl`` (flushed per
 line), ``recording.npz``, ``playback.rrd`` (rerun, ``playback_time`` timeline),
@@ -87,13 +90,14 @@ def build_parser(prog: str = "vitraj play") -> argparse.ArgumentParser:
     ap.add_argument("result", help="result.npz written by the optimizer, or its directory")
     ap.add_argument("--stand", help="stand file (TOML, see models/stand_*.toml); default: the "
                                     "stand named in the result's result.json")
-    tgt = ap.add_mutually_exclusive_group(required=True)
+    tgt = ap.add_mutually_exclusive_group()  # one of --port, --simulate, --dry-run: checked after
     tgt.add_argument("--port", help="serial device of the stand, e.g. /dev/ttyUSB0")
     tgt.add_argument("--simulate", action="store_true", help="play on the simulated stand")
     ap.add_argument("--closed-loop", action="store_true",
                     help="apply the result's gains u = U + K (X - xhat)")
     ap.add_argument("--dry-run", action="store_true",
-                    help="preflight and rehearse on the simulated stand; never open --port")
+                    help="preflight and rehearse on the simulated stand; never open --port "
+                         "(which it does not need)")
     ap.add_argument("--out", help="output directory (default out/playback/<timestamp>)")
     ap.add_argument("--quiet", action="store_true", help="print only errors")
     ap.add_argument("--rate", type=_rate, help="command rate, Hz (default: the stand's)")
@@ -129,10 +133,20 @@ def play_main(argv: list[str] | None = None) -> int:
 
 
 def _output_dir(given: str | None) -> Path:
+    """The run's output directory, created; refused if it already holds a playback run.
+
+    The path is resolved first (symbolic links and ``..`` as the kernel follows
+    them), so that ``--out new/../earlier`` names ``earlier`` whether or not
+    ``new`` exists: tested as given, a ``..`` after a missing directory hides the
+    earlier run until ``mkdir`` creates that directory, and the run overwrote it.
+    """
     if given is not None:
         if not given.strip():
             raise UsageError("--out: empty path")
-        out = Path(given)
+        try:
+            out = Path(given).resolve()
+        except (OSError, RuntimeError) as e:  # a symbolic-link loop
+            raise UsageError(f"--out {given}: cannot resolve it ({e})") from None
     else:
         base = Path("out/playback") / time.strftime("%Y%m%d-%H%M%S")
         out, k = base, 1
@@ -157,10 +171,14 @@ def _reserve(path: Path, size: int = _SUMMARY_RESERVE) -> None:
     """Write a placeholder summary now, so that its space is allocated before the run."""
     text = json.dumps({"status": "running", "note": "playback in progress or killed"})
     try:
-        with open(path, "w") as f:
+        # "x": never overwrite a summary that appeared since _output_dir looked
+        with open(path, "x") as f:
             f.write(text + " " * max(0, size - len(text) - 1) + "\n")
             f.flush()
             os.fsync(f.fileno())
+    except FileExistsError:
+        raise UsageError(f"--out {path.parent}: already holds a playback run ({path.name}); "
+                         "choose another directory (nothing is overwritten)") from None
     except OSError as e:
         raise UsageError(f"--out {path.parent}: cannot write in it ({e.strerror or e})") from None
 
@@ -191,24 +209,29 @@ def _write_summary(path: Path, summary: dict) -> bool:
 
 def _play_main(argv: list[str]) -> int:
     from .player import play
-    from .provenance import MismatchError, check_model, resolve_stand
+    from .provenance import MismatchError, check_model, locate_stand
     from .result import ResultFileError, load_result, load_result_meta
     from .stand import RateError, StandFileError, check_rate, load_stand
 
     a = build_parser().parse_args(argv)
+    if not (a.port or a.simulate or a.dry_run):
+        raise UsageError("one of the arguments --port --simulate --dry-run is required (see --help)")
     say = (lambda *_: None) if a.quiet else (lambda *m: print(*m, flush=True))
     try:
         result = load_result(a.result)
         meta = load_result_meta(a.result)
         result_dir = Path(result.path).parent
-        stand_path = Path(a.stand) if a.stand else resolve_stand(meta, result_dir, result.path)
-        if not a.stand:
-            say(f"stand: {stand_path} (named by the result's result.json)")
+        found = None if a.stand else locate_stand(meta, result_dir, result.path)
+        stand_path = Path(a.stand) if a.stand else found.path
         stand = load_stand(stand_path)
         model_note = check_model(stand, result, meta, result_dir)
         rate = check_rate(stand, stand.command_rate if a.rate is None else a.rate)
     except (StandFileError, ResultFileError, MismatchError, RateError) as e:
         raise UsageError(str(e)) from None
+    if found is not None and found.as_recorded:
+        say(f"stand: {stand_path} ({found.note})")
+    elif found is not None:  # not the file the optimizer used: say so even with --quiet
+        print(f"vitraj play: warning: stand: using {stand_path} ({found.note})", file=sys.stderr)
     say(model_note)
     cons = meta.get("constraints") if isinstance(meta, dict) else None
     if isinstance(cons, dict) and cons.get("feasible") is False:  # optimize said so and exited 1
@@ -228,6 +251,8 @@ def _play_main(argv: list[str]) -> int:
     if a.simulate or a.dry_run:
         if a.dry_run and a.port:
             say(f"dry run: {a.port} is not opened; rehearsing on the simulated stand")
+        elif a.dry_run:
+            say("dry run: rehearsing on the simulated stand")
         sim = _simulator(stand, stand_path, out)
         try:
             port = sim.start()
@@ -243,7 +268,7 @@ def _play_main(argv: list[str]) -> int:
         if sim is not None:
             sim_summary = sim.stop()
     summary = {"status": oc.status, "reason": oc.reason, "ticks_sent": oc.ticks_sent,
-               "safe": oc.safe, "shutdown": oc.shutdown,
+               "safe": oc.safe, "port_opened": oc.port_opened, "shutdown": oc.shutdown,
                "stats": oc.stats.as_dict() if oc.stats else None,
                "port": port, "simulated": sim is not None, "stand": str(stand_path),
                "transport": stand.transport, "rate": rate, "model_check": model_note,
@@ -271,9 +296,10 @@ def _play_main(argv: list[str]) -> int:
                   + (f"; {len(errs) - 1} later write(s) failed too, see summary.json)"
                      if len(errs) > 1 else ")") if errs else "")
     if oc.status not in ("completed", "refused"):
-        print(f"{oc.status}: {oc.reason}; stand {'safe (acknowledged)' if oc.safe else 'NOT confirmed safe'}: "
-              f"{'; '.join(oc.shutdown)}" + (f"; {incomplete}" if incomplete else ""),
-              file=sys.stderr)
+        state = ("" if not oc.port_opened  # nothing was sent: nothing to acknowledge
+                 else "stand safe (acknowledged): " if oc.safe else "stand NOT confirmed safe: ")
+        print(f"{oc.status}: {oc.reason}; {state}{'; '.join(oc.shutdown)}"
+              + (f"; {incomplete}" if incomplete else ""), file=sys.stderr)
     elif incomplete:
         print(f"vitraj play: warning: {incomplete}", file=sys.stderr)
     say(f"outputs in {out}")

@@ -33,7 +33,10 @@ a typo cannot silently drop a limit)::
     [stand]
     name = "bench-stand"            # str
     command_rate = 100.0            # Hz, set-point rate of the real-time loop
-    baud = 921600                   # optional, serial baud rate (default 921600)
+    baud = 921600                   # optional, serial baud rate (default 921600;
+                                    #   1000000 with transport = "dynamixel", one
+                                    #   of DYNAMIXEL_BAUDS; X-series servos leave
+                                    #   the factory at 57600: set Baud Rate(8) = 3)
     watchdog_timeout = 0.1          # s, firmware stops motors after this silence
     feedback_timeout = 0.1          # optional, s without valid feedback -> fault
                                     #   (default: watchdog_timeout)
@@ -68,7 +71,11 @@ a typo cannot silently drop a limit)::
     tracking_tolerance = 0.02       # m, > 0, |commanded - measured| allowed
     home = 0.5                      # optional, m, where ramp-out parks the axis
     servo_id = 1                    # transport "dynamixel" only (required there):
-                                    #   the servo's ID, 0..252, unique
+                                    #   the servo's ID, 0..252, unique; there
+                                    #   velocity_max may need at most the servo
+                                    #   model's no-load speed (dxltable.ServoModel.
+                                    #   no_load_rpm): velocity_max * gearing * 60
+                                    #   / (pi * pulley_diameter) rev/min
 
     [dynamixel]                     # required with transport = "dynamixel"
     servo_model = "XM430-W210"      # X-series model of every servo (checked by ping;
@@ -117,14 +124,20 @@ __all__ = [
     "parse_stand",
     "read_toml",
     "check_rate",
+    "servo_rpm",
     "TRANSPORTS",
     "DYNAMIXEL_BAUDS",
+    "DYNAMIXEL_DEFAULT_BAUD",
 ]
 
 TRANSPORTS = ("line", "dynamixel")
 #: Baud rates both an X-series servo (Baud Rate(8) values 0-6) and the SDK's
 #: PortHandler support.
 DYNAMIXEL_BAUDS = (9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000)
+#: ``[stand] baud`` of a Dynamixel stand that gives none: one tick's exchange with two
+#: servos (88 bytes) takes 0.88 ms (docs/playback.md §4); at the servos' factory 57600
+#: baud it would take 15 ms, more than a 100 Hz period.
+DYNAMIXEL_DEFAULT_BAUD = 1_000_000
 #: Extended Position Control Mode range of X-series servos, counts (+-256 rev).
 DYNAMIXEL_POSITION_RANGE = 1_048_575
 _MAX_STAND_FILE = 1 << 20
@@ -402,7 +415,6 @@ def parse_stand(data: dict, path: str | Path = "<stand>") -> Stand:
     c.table(st, "stand", _STAND_KEYS)
     name = c.get(st, "stand", "name", "str")
     rate = c.get(st, "stand", "command_rate", "float", positive=True)
-    baud = c.get(st, "stand", "baud", "int", default=921600, positive=True)
     wd = c.get(st, "stand", "watchdog_timeout", "float", positive=True)
     fb = c.get(st, "stand", "feedback_timeout", "float", default=wd, positive=True)
     kmiss = c.get(st, "stand", "max_consecutive_misses", "int", default=5, positive=True)
@@ -417,6 +429,8 @@ def parse_stand(data: dict, path: str | Path = "<stand>") -> Stand:
     if transport not in TRANSPORTS:
         raise c.fail("stand.transport", f"must be one of {', '.join(map(repr, TRANSPORTS))}, "
                                         f"got {transport!r}")
+    baud = c.get(st, "stand", "baud", "int", positive=True,
+                 default=DYNAMIXEL_DEFAULT_BAUD if transport == "dynamixel" else 921600)
     model = c.get(st, "stand", "model", "str", default=None)
     lag = c.get(st, "stand", "drive_time_constant", "float", default=0.0)
     if lag < 0:
@@ -463,6 +477,7 @@ def parse_stand(data: dict, path: str | Path = "<stand>") -> Stand:
             if ax.encoder_counts != 4096:
                 raise c.fail(f"{t}.encoder_counts", "must be 4096 for X-series servos "
                                                     f"(counts per output revolution), got {ax.encoder_counts}")
+            _check_servo_speed(c, t, ax, dxl.servo_model)
         elif ax.servo_id is not None:
             raise c.fail(f"{t}.servo_id", 'only allowed with [stand] transport = "dynamixel"')
         if ax.position_max <= ax.position_min:
@@ -575,6 +590,28 @@ def _parse_dynamixel(c: _Ctx, data: dict, baud: int, watchdog: float) -> Dynamix
         raise c.fail("stand.watchdog_timeout", f"must be within the servos' Bus Watchdog range "
                                                f"0.02..2.54 s, got {watchdog}")
     return cfg
+
+
+def servo_rpm(ax: Axis) -> float:
+    """Motor (servo output) speed, rev/min, that the axis's ``velocity_max`` needs:
+    ``velocity_max * gearing * 60 / (pi * pulley_diameter)``."""
+    return ax.velocity_max * ax.gearing * 60.0 / (math.pi * ax.pulley_diameter)
+
+
+def _check_servo_speed(c: _Ctx, t: str, ax: Axis, servo_model: str) -> None:
+    """Refuse an axis whose ``velocity_max`` needs more than its servo's no-load speed."""
+    from .dxltable import SERVO_MODELS
+
+    m = SERVO_MODELS[servo_model]
+    need = servo_rpm(ax)
+    if need > m.no_load_rpm:
+        vmax = m.no_load_rpm * math.pi * ax.pulley_diameter / (60.0 * ax.gearing)
+        raise c.fail(f"{t}.velocity_max",
+                     f"axis {ax.name!r}: {ax.velocity_max:g} m/s needs {need:.0f} rev/min of its "
+                     f"{servo_model} at gearing {ax.gearing:g} and pulley_diameter "
+                     f"{ax.pulley_diameter:g} m, but the servo turns at most {m.no_load_rpm:g} rev/min "
+                     f"(no load, 12 V): at most {vmax:.3g} m/s at this gearing (check gearing: servo "
+                     "revolutions per pulley revolution, e.g. 1/3 for a 1:3 step-up)")
 
 
 def check_for_model(stand: Stand, model_name: str, kinematic_names) -> None:
