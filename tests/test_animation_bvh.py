@@ -247,6 +247,10 @@ BAD_BVH = [
     ("nan", _replace("0.3 0.1 0.0", "0.3 x 0.0"), 27, "frame 2, value 2: 'x' is not a number"),
     ("fewer", _replace("Frames: 3", "Frames: 4"), 27, "declares 4 frames but the file has 3"),
     ("more", _replace("Frames: 3", "Frames: 2"), 27, "more frame lines than the 2 declared"),
+    # a count the lines do not back is named before anything is allocated (was a MemoryError)
+    ("huge", _replace("Frames: 3", "Frames: 999999999999"), 27,
+     "'Frames:' declares 999999999999 frames but the file has 3 frame lines"),
+    ("aftermotion", _replace("}\nMOTION", "} MOTION Frames: 3"), 20, "unexpected text after MOTION"),
     ("frametime", _replace("Frame Time: 0.04", "Frame Time: -0.04"), 23, "frame time must be > 0"),
     ("frames", _replace("Frames: 3", "Frames: three"), 22, "'three' is not an integer"),
     ("nomotion", SAMPLE.split("MOTION")[0], 20, "missing MOTION section"),
@@ -282,6 +286,21 @@ def test_tolerant_layout_crlf_tabs_braces_and_names():
     assert parse_bvh(format_bvh(b)) == b
     with pytest.raises(AnimationFileError, match=r"^<string>:10: frame 0 has 2 values"):
         parse_bvh(text.replace("90\r\n\r\n-90", "90 1\r\n\r\n-90"))
+
+
+def test_motion_after_the_closing_brace_on_one_line():
+    """``} MOTION`` (the hierarchy's last brace and MOTION on one line) reads as the
+    two-line layout does (it was a TypeError)."""
+    text = _replace("}\nMOTION", "} MOTION")
+    assert parse_bvh(text) == parse_bvh(SAMPLE)
+
+
+def test_missing_file_and_directory_are_named(tmp_path):
+    with pytest.raises(AnimationFileError, match=r"nope\.bvh: not found$"):
+        read_bvh(tmp_path / "nope.bvh")
+    (tmp_path / "d.bvh").mkdir()
+    with pytest.raises(AnimationFileError, match=r"d\.bvh: is a directory, not a BVH file$"):
+        read_bvh(tmp_path / "d.bvh")
 
 
 def test_byte_order_mark_and_latin1_text(tmp_path):

@@ -2,6 +2,9 @@
 cover, kinematic retargeting and the string-held start."""
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +30,36 @@ def test_inspect_a_real_clip(capsys):
     assert "translation 'add' (detected)" in out and "give the same motion" in out
     assert "      LeftUpLeg  (1.65674 -1.80282 0.62477; Zrotation Yrotation Xrotation)" in out
     assert "LeftToeBase  (0.19704 -0.54136 2.14581; Zrotation Yrotation Xrotation; End Site 0 0 1.11249)" in out
+
+
+def test_inspect_quiet_prints_nothing_and_a_closed_pipe_ends_quietly(tmp_path, capsys):
+    clip = str(DATA / "bvh" / "walk.bvh")
+    for path in (clip, str(ROOT / "models" / "marionette3d.toml")):
+        assert main(["inspect", "-q", path]) == 0
+        assert capsys.readouterr() == ("", "")
+    # `vitraj inspect CLIP.bvh | head`: the reader is gone before the clip is described
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "vitraj.cli", "inspect", clip], stdout=write,
+                              stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    finally:
+        os.close(write)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+
+@pytest.mark.parametrize("command", ["inspect", "optimize"])
+def test_a_missing_clip_or_a_directory_is_one_line(tmp_path, capsys, command):
+    (tmp_path / "d.bvh").mkdir()
+    for path, reason in ((tmp_path / "d.bvh", "is a directory"), (tmp_path / "nonexist.bvh", "not found")):
+        argv = ["inspect", str(path)] if command == "inspect" else [
+            "optimize", "models/marionette3d.toml", "--animation", str(path), "--retarget",
+            "models/louise_marionette3d.retarget.toml", "--out", str(tmp_path / "out"), "-q"]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err == f"vitraj {command}: error: {path}: {reason}" + (", not a BVH file\n" if "dir" in reason
+                                                                         else "\n"), err
+    assert not (tmp_path / "out").exists()
 
 
 def test_inspect_tells_the_convention_of_a_clip_written_the_other_way(tmp_path, capsys):

@@ -74,18 +74,28 @@ def _default(name):
 
 
 def cmd_inspect(args):
+    """Describe a model or a BVH clip; ``-q`` reads and checks it but prints nothing, and a
+    reader that stops early (``vitraj inspect CLIP.bvh | head``) ends it quietly."""
     if Path(args.model).suffix.lower() == ".bvh":
         from .animation import read_bvh
 
-        print("\n".join(read_bvh(args.model).describe()))
+        lines = read_bvh(args.model).describe()
+    else:
+        m = _load(args.model)
+        lines = [f"model {m.name} ({args.model})",
+                 f"  dynamic configurations   ({m.nd}): {', '.join(m.dynamic_names)}",
+                 f"  kinematic configurations ({m.nk}): {', '.join(m.kinematic_names) or '-'}",
+                 f"  force inputs             ({m.nu}): {', '.join(m.input_names) or '-'}",
+                 f"  constraints              ({m.nc}): {', '.join(m.constraint_names) or '-'}",
+                 f"  bodies                   ({len(m.bodies)}): {', '.join(b.name for b in m.bodies)}"]
+    if getattr(args, "quiet", False):
         return 0
-    m = _load(args.model)
-    print(f"model {m.name} ({args.model})")
-    print(f"  dynamic configurations   ({m.nd}): {', '.join(m.dynamic_names)}")
-    print(f"  kinematic configurations ({m.nk}): {', '.join(m.kinematic_names) or '-'}")
-    print(f"  force inputs             ({m.nu}): {', '.join(m.input_names) or '-'}")
-    print(f"  constraints              ({m.nc}): {', '.join(m.constraint_names) or '-'}")
-    print(f"  bodies                   ({len(m.bodies)}): {', '.join(b.name for b in m.bodies)}")
+    try:
+        print("\n".join(lines), flush=True)
+    except BrokenPipeError:  # the reader closed the pipe: nothing more to say, and no traceback at exit
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 

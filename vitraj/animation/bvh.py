@@ -707,7 +707,8 @@ class _Lines:
                     cur.append(tok)
             if cur:
                 self.items.append((n, cur))
-            if toks and toks[0] == "MOTION":
+            # MOTION starts the line, or follows the hierarchy's closing brace on it ("} MOTION")
+            if any(t == "MOTION" and (k == 0 or toks[k - 1] in "{}") for k, t in enumerate(toks)):
                 self.motion_line = n
                 break
 
@@ -887,12 +888,16 @@ def parse_bvh(text: str, source: str | None = None, translation: str = "auto") -
         raise lines.error(ln, f"frame time {m.group(1)!r} is not a number") from None
     if not (np.isfinite(frame_time) and frame_time > 0):
         raise lines.error(ln, f"frame time must be > 0, got {m.group(1)}")
+    # the frame lines present, counted before anything is allocated: a 'Frames:' count
+    # the file does not back (a damaged or hand-edited header) is an error, not a huge array
+    present = [n for n in range(i + 1, len(raw) + 1) if raw[n - 1].strip()]
+    if n_frames > len(present) and nchan > 0:
+        raise lines.error(len(raw), f"'Frames:' declares {n_frames} frames but the file has "
+                          f"{len(present)} frame lines")
     frames = np.zeros((n_frames, nchan))
     k = 0
-    for lineno in range(i + 1, len(raw) + 1):
+    for lineno in present:
         toks = raw[lineno - 1].split()
-        if not toks:
-            continue
         if k >= n_frames:
             raise lines.error(lineno, f"more frame lines than the {n_frames} declared by "
                               "'Frames:'")
@@ -908,9 +913,6 @@ def parse_bvh(text: str, source: str | None = None, translation: str = "auto") -
         if not np.all(np.isfinite(frames[k])):
             raise lines.error(lineno, f"frame {k} has a non-finite value")
         k += 1
-    if k < n_frames and nchan > 0:
-        raise lines.error(len(raw), f"'Frames:' declares {n_frames} frames but the file has "
-                          f"{k}")
     clip = BVH(joints, frame_time, frames, source=source)
     if translation == "auto":
         clip.detection = detect_translation(clip)
@@ -936,10 +938,19 @@ def read_bvh(path, translation: str = "auto") -> BVH:
     Raises
     ------
     AnimationFileError
-        For malformed content, naming the file, line and reason.
+        For malformed content, naming the file, line and reason; also for a
+        path that does not exist (``PATH: not found``), is a directory or
+        cannot be read.
     """
     path = Path(path)
-    raw = path.read_bytes()
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise AnimationFileError(path, "not found") from None
+    except IsADirectoryError:
+        raise AnimationFileError(path, "is a directory, not a BVH file") from None
+    except OSError as exc:
+        raise AnimationFileError(path, f"cannot read the file: {exc.strerror or exc}") from None
     try:  # UTF-8 (a byte-order mark dropped), else Latin-1, which older exporters write
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError:
