@@ -87,3 +87,37 @@ def test_tension_summary_leaves_out_step_0_and_times_the_pushing():
 
     s = tension_summary({"a": np.array([-5.0, 2.0, -1.0, -0.5, 3.0])}, 0.01)
     assert s == {"a": {"min_tension_N": -1.0, "max_tension_N": 3.0, "pushing_s": 0.02}}
+
+
+def test_rounding_noise_is_not_a_push_on_the_shipped_marionette(tmp_path):
+    """`vitraj simulate models/marionette3d.toml --duration 0.2`: the head string carries
+    the puppet (14.8 N); the knee and back strings carry nothing but the VI's rounding
+    (-3.08e-12 N, -4.83e-13 N), which was reported as pushing for 0.19 s."""
+    import json
+
+    from vitraj.cli import main
+    from vitraj.dynamics.strings import describe_tension
+
+    assert main(["simulate", str(models_dir() / "marionette3d.toml"), "--duration", "0.2", "-q",
+                 "--out", str(tmp_path / "sim")]) == 0
+    strings = json.loads((tmp_path / "sim" / "result.json").read_text())["strings"]
+    r = np.load(tmp_path / "sim" / "result.npz")
+    raw = dict(zip(r["tension_names"], r["tension"][1:].T))
+    assert strings["head_string"]["min_tension_N"] == pytest.approx(14.8131, rel=1e-5)
+    for name in ("l_knee_string", "r_knee_string", "back_string", "l_hand_string"):
+        assert 0 < np.abs(raw[name]).max() < 1e-10          # the noise is there in the raw tensions ...
+        assert strings[name] == {"min_tension_N": 0.0, "max_tension_N": 0.0, "pushing_s": 0.0}, name
+        assert describe_tension(name, strings[name]) == f"string {name}: slack (0 N)"
+    assert describe_tension("head_string", strings["head_string"]) == "string head_string: tension 14.8 to 14.8 N"
+
+
+def test_a_push_beyond_the_tolerance_is_still_a_push():
+    from vitraj.dynamics.strings import TENSION_RTOL, describe_tension, tension_summary
+
+    T = {"load": np.array([0.0, 10.0, 10.0, 10.0]), "b": np.array([0.0, -2e-5, -0.5e-5, 1.0])}
+    s = tension_summary(T, 0.01)                 # force scale 10 N: tolerance 1e-5 N
+    assert s["b"] == {"min_tension_N": -2e-5, "max_tension_N": 1.0, "pushing_s": 0.01}
+    assert describe_tension("b", s["b"]) == ("string b: tension -2e-05 to 1 N; it pushes for 0.01 s "
+                                             "(a real string would go slack)")
+    assert tension_summary(T, 0.01, force_scale=100.0)["b"]["pushing_s"] == 0.0  # tolerance 1e-4 N
+    assert TENSION_RTOL == 1e-6

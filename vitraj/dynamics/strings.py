@@ -10,7 +10,9 @@ tension is therefore ::
 
 positive when the string pulls. In the continuous and static forms (force
 ``+Dh^T lam``) it is ``T = -2 |p_a - p_b| lam``. A real string can only pull: ``T_k < 0`` marks steps
-where the bilateral model makes the string push (a real one would go slack).
+where the bilateral model makes the string push (a real one would go slack);
+:func:`tension_summary` counts a tension within ``TENSION_RTOL`` (1e-6) of the run's force
+scale as 0, so rounding noise on a string that carries nothing is not a push.
 
 Step 0 of a trajectory started from a velocity (:meth:`MidpointVI.initial_momentum
 <vitraj.dynamics.vi.MidpointVI.initial_momentum>`, ``p_0 = -D1 L_d(q_0, q_0 + dt dq_0)``)
@@ -25,7 +27,8 @@ import numpy as np
 
 from ..model.elements import DistanceConstraint
 
-__all__ = ["string_rows", "world_points", "string_tensions", "continuous_string_tensions", "tension_summary"]
+__all__ = ["string_rows", "world_points", "string_tensions", "continuous_string_tensions", "tension_summary",
+           "describe_tension", "TENSION_RTOL"]
 
 
 def string_rows(model) -> dict:
@@ -85,16 +88,61 @@ def continuous_string_tensions(model, q, lam) -> dict:
     return {name: -2.0 * lengths[:, i] * lam[:, row] for i, (name, row) in enumerate(rows.items())}
 
 
-def tension_summary(tensions: dict, dt: float, skip_first: bool = True) -> dict:
-    """Per string: smallest and largest tension [N] and how long it pushes [s]
-    (``T < 0``, steps of ``dt``); step 0 is left out when ``skip_first`` (module
-    docstring)."""
+#: Tensions within this fraction of the run's force scale count as zero (rounding, not a
+#: push): the VI's Newton tolerance (1e-10 in momentum units) alone leaves ``2 L 1e-10 / dt``,
+#: about 1e-8 N at dt = 0.01 s, i.e. 1e-9 of a 15 N marionette's weight.
+TENSION_RTOL = 1e-6
+
+
+def tension_summary(tensions: dict, dt: float, skip_first: bool = True, *,
+                    force_scale: float | None = None, rtol: float = TENSION_RTOL) -> dict:
+    """Per string: smallest and largest tension [N] and how long it pushes [s].
+
+    A tension counts as pushing when ``T < -tol`` with ``tol = rtol * force_scale``;
+    tensions within ``tol`` of zero are reported as 0 (a string that carries nothing,
+    not one that pushes by rounding noise).
+
+    Parameters
+    ----------
+    tensions : dict
+        String name -> tension per step (N,) [N], e.g. from :func:`string_tensions`.
+    dt : float
+        Time step [s]; ``pushing_s`` counts steps of ``dt``.
+    skip_first : bool
+        Leave out step 0 (module docstring).
+    force_scale : float, optional
+        The run's force scale [N]; default the largest ``|T|`` of any string over the
+        steps judged (the load the strings carry; 0 when they carry nothing).
+    rtol : float
+        Fraction of ``force_scale`` within which a tension is zero
+        (:data:`TENSION_RTOL`).
+
+    Returns
+    -------
+    dict
+        Name -> ``{"min_tension_N", "max_tension_N", "pushing_s"}``.
+    """
+    series = {name: np.asarray(T, dtype=float)[1:] if skip_first else np.asarray(T, dtype=float)
+              for name, T in tensions.items()}
+    if force_scale is None:
+        force_scale = max((float(np.abs(T).max()) for T in series.values() if T.size), default=0.0)
+    tol = rtol * float(force_scale)
     out = {}
-    for name, T in tensions.items():
-        T = np.asarray(T)[1:] if skip_first else np.asarray(T)
+    for name, T in series.items():
+        T = np.where(np.abs(T) <= tol, 0.0, T)
         out[name] = {"min_tension_N": float(T.min()), "max_tension_N": float(T.max()),
                      "pushing_s": float(dt * np.count_nonzero(T < 0))}
     return out
+
+
+def describe_tension(name: str, summary: dict) -> str:
+    """One line on a string's :func:`tension_summary` entry: ``string NAME: slack (0 N)``
+    for a string that carries nothing, else its tension range and how long it pushes."""
+    lo, hi, push = summary["min_tension_N"], summary["max_tension_N"], summary["pushing_s"]
+    if lo == 0.0 and hi == 0.0:
+        return f"string {name}: slack (0 N)"
+    pushes = f"; it pushes for {push:.2f} s (a real string would go slack)" if push else ""
+    return f"string {name}: tension {lo:.3g} to {hi:.3g} N{pushes}"
 
 
 def _lengths_and_rows(model, q, lam):
