@@ -297,3 +297,21 @@ def test_read_animation_dispatches_on_extension(tmp_path):
     bad.write_text("")
     with pytest.raises(AnimationFileError, match=r"clip\.fbx: unknown animation file type"):
         read_animation(bad)
+
+
+def test_a_span_reads_the_clip_as_if_it_began_at_its_first_frame():
+    """A rotation channel that wraps before the span (170 -> -170 deg) starts at the
+    file's own value, -170 deg, not at the 190 deg the clip-wide unwrapping made of it,
+    and the spline ignores the frames before the span."""
+    from vitraj.animation import BVH, BVHJoint
+
+    values = np.array([0.0, 170.0, -170.0, -150.0, -130.0, -110.0, -90.0])[:, None]
+    clip = BVH([BVHJoint("a", (0, 0, 0), ("Zrotation",))], 0.1, values)
+    late = BVH(clip.joints, 0.1, values[2:])
+    m = Mapping([ChannelMap("a.Zrotation", "z")])
+    d = desired_trajectory(clip.to_animation(), m, ["z"], 0.05, duration=0.3, start=0.2)
+    ref = desired_trajectory(late.to_animation(), m, ["z"], 0.05, duration=0.3, start=0.0)
+    assert d.q[0, 0] == pytest.approx(np.deg2rad(-170.0))
+    np.testing.assert_allclose(d.q, ref.q, atol=1e-12)
+    np.testing.assert_allclose(d.dq, ref.dq, atol=1e-12)
+    np.testing.assert_allclose(d.ddq, ref.ddq, atol=1e-12)

@@ -91,3 +91,52 @@ def test_shipped_retarget_files_on_the_real_clips(puppet, name, start, calibrati
     # the root follows its displacement and heading from step 0: it starts near rest
     # (the pelvis pair also turns it)
     assert r.desired["torso_z"][0] == pytest.approx(0.4, abs=1e-3) and abs(r.desired["torso_yaw"][0]) < 0.1
+
+
+def _without_frame_0(path, tmp_path):
+    """The clip file with its first frame line deleted (``Frames:`` one less): the same
+    file as the performer would have written it from frame 1 on."""
+    lines = path.read_text().splitlines(keepends=True)
+    m = next(i for i, s in enumerate(lines) if s.strip() == "MOTION")
+    n = int(lines[m + 1].split(":")[1])
+    lines[m + 1] = f"Frames: {n - 1}\n"
+    out = tmp_path / f"{path.stem}_from1.bvh"
+    out.write_text("".join(lines[:m + 3] + lines[m + 4:]))
+    return out
+
+
+def test_frames_before_the_start_do_not_shape_the_retargeted_motion(puppet, tmp_path):
+    """The walk's frame 0 is a T-pose; a run from frame 1 (t = 1/120 s) retargets as the
+    clip with frame 0 deleted does from 0 s. Through one spline over the whole clip the
+    T-pose bent the first steps: r_shoulder_roll -0.0356 against -0.0203 at step 1 and
+    a desired rate of -6.1 against 0.23 rad/s at t = 0."""
+    spec = load_retarget(MODELS / "walk_marionette3d.retarget.toml")
+    full = read_bvh(DATA / "walk.bvh", translation=spec.translation)
+    cut = read_bvh(_without_frame_0(DATA / "walk.bvh", tmp_path), translation=spec.translation)
+    np.testing.assert_array_equal(cut.frames, full.frames[1:])
+    a = retarget(full, spec, puppet, 0.01, duration=0.5, start=1 / 120)
+    b = retarget(cut, spec, puppet, 0.01, duration=0.5, start=0.0)
+    # the frame time is 0.0083333 s, so 1/120 s is 3.3e-8 s past frame 1: the runs differ only by that
+    np.testing.assert_allclose(a.desired.q, b.desired.q, atol=1e-6)
+    np.testing.assert_allclose(a.desired.dq, b.desired.dq, atol=1e-3)
+    assert a.desired["r_shoulder_roll"][1] == pytest.approx(-0.0203, abs=1e-4)
+    assert abs(a.desired.dq[0, list(puppet.config_names).index("r_shoulder_roll")]) < 0.5
+
+
+def test_frames_before_the_start_do_not_shape_a_channel_map(tmp_path):
+    """The mapping path: the walk's right arm channels mapped straight onto the puppet's
+    shoulder, read from frame 1 of the clip and from the clip with frame 0 deleted."""
+    from vitraj.animation import desired_trajectory, parse_mapping, read_animation
+
+    mapping = parse_mapping('[[map]]\nchannel = "RightArm.Zrotation"\nconfig = "r_shoulder_roll"\n'
+                            '[[map]]\nchannel = "RightArm.Xrotation"\nconfig = "r_shoulder_pitch"\n')
+    names = ["r_shoulder_roll", "r_shoulder_pitch"]
+    a = desired_trajectory(read_animation(DATA / "walk.bvh"), mapping, names, 0.01, duration=0.5, start=1 / 120)
+    b = desired_trajectory(read_animation(_without_frame_0(DATA / "walk.bvh", tmp_path)), mapping, names, 0.01,
+                           duration=0.5, start=0.0)
+    np.testing.assert_allclose(a.q, b.q, atol=1e-6)
+    np.testing.assert_allclose(a.dq, b.dq, atol=1e-3)
+    np.testing.assert_allclose(a.ddq, b.ddq, atol=0.5)
+    # the file's own values at frame 1 (degrees), and the rate between frames 1 and 2
+    walk = read_bvh(DATA / "walk.bvh")
+    assert a.q[0, 0] == pytest.approx(np.deg2rad(walk.channel("RightArm.Zrotation")[1]), abs=1e-6)

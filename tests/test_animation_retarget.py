@@ -112,7 +112,7 @@ def test_a_motion_the_model_can_do_is_recovered_exactly(puppet):
     assert all(v == 0.0 for v in r.calibration_deg.values())    # both zero poses hang straight
     d = r.desired
     t = 0.5 + d.t
-    anim = clip.to_animation()
+    anim = clip.to_animation().window(t[0], t[-1])   # the splines through the span's frames, as retarget reads them
     # the skeleton's joint angles are the marionette's (axes: BVH z forward -> x, x left -> y)
     for chan, cfg in [("LeftUpperArm.Xrotation", "l_shoulder_pitch"), ("LeftForearm.Xrotation", "l_elbow"),
                       ("RightUpperArm.Xrotation", "r_shoulder_pitch"), ("LeftThigh.Xrotation", "l_hip_pitch"),

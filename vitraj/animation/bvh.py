@@ -554,17 +554,23 @@ class BVH:
         names = self.channel_names if channels is None else self.select(channels)
         cols = [self.channel_index(n) for n in names]
         vals = self.frames[:, cols].copy()
+        turns = np.zeros_like(vals)   # what unwrapping added, so that a window can start at the file's value
         for k, n in enumerate(names):
             if positions == "local" and n.endswith("position") and self.translation == "add":
                 joint, chan = n.rsplit(".", 1)
                 vals[:, k] += self.joint(joint).offset["XYZ".index(chan[0])]
             if n.endswith("rotation"):
                 if unwrap and len(vals) > 1:
+                    raw = vals[:, k].copy()
                     vals[:, k] = np.rad2deg(np.unwrap(np.deg2rad(vals[:, k])))
+                    turns[:, k] = np.round((vals[:, k] - raw) / 360.0) * 360.0
                 if radians:
                     vals[:, k] = np.deg2rad(vals[:, k])
-        return SampledAnimation(self.times, vals, names, interpolation=interpolation,
+                    turns[:, k] = np.deg2rad(turns[:, k])
+        anim = SampledAnimation(self.times, vals, names, interpolation=interpolation,
                                 name=Path(self.source).stem if self.source else "")
+        anim._unwrap_turns = turns   # used by SampledAnimation.window
+        return anim
 
     @classmethod
     def from_animation(cls, joints: Sequence[BVHJoint], animation, frame_time: float,

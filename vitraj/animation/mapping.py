@@ -61,7 +61,7 @@ import numpy as np
 
 from ._toml import TRANSLATION_CHOICES, Checker, describe, parse_toml_text, read_toml_file
 from .errors import AnimationFileError
-from .resample import check_span, resample
+from .resample import SampledAnimation, check_span, resample
 
 __all__ = [
     "DEFAULT_WEIGHT",
@@ -430,8 +430,10 @@ def desired_trajectory(animation, mapping: Mapping, model, dt: float,
     """
     cfg = _config_names(model)
     mapping.check(cfg, list(animation.channel_names))
-    check_span(animation, dt, duration, start=start, time_scale=time_scale,
-               source=getattr(animation, "source", None) or getattr(animation, "name", None))
+    tau, src = check_span(animation, dt, duration, start=start, time_scale=time_scale,
+                          source=getattr(animation, "source", None) or getattr(animation, "name", None))
+    if isinstance(animation, SampledAnimation):  # samples before the start do not shape the motion
+        animation = animation.window(src[0], src[-1])
     res = resample(animation, dt, duration, time_scale=time_scale, start=start,
                    channels=mapping.channels)
     return mapping.apply(res, cfg)

@@ -99,6 +99,50 @@ class SampledAnimation:
             else:
                 self._spline = PchipInterpolator(times, values, axis=0)
 
+    #: Samples a :meth:`window` keeps at least (when the animation has them): four make
+    #: the not-a-knot cubic a true cubic spline rather than one parabola or line.
+    WINDOW_MIN_SAMPLES = 4
+
+    def window(self, t0: float, t1: float) -> SampledAnimation:
+        """The animation refitted on only the samples a span ``[t0, t1]`` reads.
+
+        The samples kept run from the one at or just before ``t0`` to the one at or
+        just after ``t1`` (further samples after it, up to :attr:`WINDOW_MIN_SAMPLES`
+        in all, when the span lies within fewer), so samples before ``t0`` do not
+        shape the interpolation: a spline through the whole clip carries, e.g., a
+        capture's reference pose at frame 0 into the motion from frame 1 on. Channels
+        unwrapped by :meth:`~vitraj.animation.bvh.BVH.to_animation` start at the
+        file's own value at the first kept sample, as if the clip began there.
+
+        Parameters
+        ----------
+        t0, t1 : float
+            First and last time the span reads [s], ``t0 <= t1``.
+
+        Returns
+        -------
+        SampledAnimation
+            Same channels, interpolation and name; ``self`` when every sample is kept.
+        """
+        n = len(self.times)
+        i0 = int(np.clip(np.searchsorted(self.times, t0, side="right") - 1, 0, n - 1))
+        i1 = int(np.clip(np.searchsorted(self.times, t1, side="left"), i0, n - 1))
+        i1 = min(max(i1, i0 + self.WINDOW_MIN_SAMPLES - 1), n - 1)
+        if i0 == 0 and i1 == n - 1:
+            return self
+        values = self.values[i0:i1 + 1].copy()
+        turns = getattr(self, "_unwrap_turns", None)
+        if turns is not None:  # whole turns the clip-wide unwrapping added before sample i0
+            values -= turns[i0]
+        out = SampledAnimation(self.times[i0:i1 + 1], values, self.channel_names,
+                               interpolation=self.interpolation, name=self.name)
+        if turns is not None:
+            out._unwrap_turns = turns[i0:i1 + 1] - turns[i0]
+        for attr in ("source",):
+            if hasattr(self, attr):
+                setattr(out, attr, getattr(self, attr))
+        return out
+
     @property
     def start_time(self) -> float:
         """First sample time [s]."""

@@ -570,7 +570,9 @@ def retarget(clip: BVH, spec: Retarget, model, dt: float, duration: float | None
     # channel values on the time grid (degrees, rotations unwrapped), then kinematics
     anim = clip.to_animation(radians=False, unwrap=True)
     tau, src = check_span(anim, dt, duration, start=start, time_scale=time_scale, source=clip.source)
-    values = anim.evaluate(src)
+    # the splines through the frames the span reads only: frames before the start (a
+    # capture's reference pose at frame 0) do not shape the motion
+    values = anim.window(src[0], src[-1]).evaluate(src)
     P, W = _performer_points(clip, spec.pairs, values)
     up_p = spec._performer_up()
     root = clip.joint_index(spec.performer_root) if spec.performer_root else 0
