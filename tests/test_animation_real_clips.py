@@ -140,3 +140,34 @@ def test_frames_before_the_start_do_not_shape_a_channel_map(tmp_path):
     # the file's own values at frame 1 (degrees), and the rate between frames 1 and 2
     walk = read_bvh(DATA / "walk.bvh")
     assert a.q[0, 0] == pytest.approx(np.deg2rad(walk.channel("RightArm.Zrotation")[1]), abs=1e-6)
+
+
+def test_louise_head_stays_on_the_branch_near_rest_whatever_the_start(puppet):
+    """A head direction on the yaw-pitch neck fits (yaw, pitch) and (yaw + pi, -pitch).
+    From 0 s the warm start used to drift onto the far twin (neck_yaw 3.95 rad at 7 s,
+    then 2.40 ... 1.91, -0.29 at 8.05-8.09 s: a 2.2 rad jump in one step) while the run
+    from 7 s kept the near one; now both give the same head from 7 s on, and the one
+    switch left (6.11 s, where the head's sideways tilt makes both twins about as far
+    from rest) is warned about, naming the joint, the time and the size."""
+    from vitraj.animation import RetargetWarning
+    from vitraj.animation.retarget import JUMP_RAD
+
+    spec = load_retarget(MODELS / "louise_marionette3d.retarget.toml")
+    clip = read_bvh(DATA / "louise.bvh", translation=spec.translation)
+    with pytest.warns(RetargetWarning) as caught:
+        full = retarget(clip, spec, puppet, 0.01, duration=9.0, start=0.0)
+    late = retarget(clip, spec, puppet, 0.01, duration=2.0, start=7.0)
+    assert not late.warnings
+    for name in ("neck_yaw", "neck_pitch", "l_shoulder_roll", "r_knee"):
+        np.testing.assert_allclose(full.desired[name][700:], late.desired[name], atol=0.01, err_msg=name)
+    yaw = full.desired["neck_yaw"]
+    assert abs(yaw[700]) < 1.0 and yaw[809] == pytest.approx(-0.289, abs=0.01)
+    assert np.abs(np.diff(yaw[700:])).max() < 0.2            # was 2.2 at 8.09 s
+    # the warning: the one jump left, at 6.11 s, by 3.06 rad
+    steps = np.abs(np.diff(yaw))
+    assert np.flatnonzero(steps > JUMP_RAD).tolist() == [611]
+    said = [str(w.message) for w in caught]
+    assert said == full.warnings and len(said) == 2
+    assert said[0].startswith("louise.bvh: retargeted neck_yaw jumps by 3.06 rad (175 deg) in one step at 6.11 s")
+    assert "neck_pitch jumps by 0.86 rad" in said[1]
+    assert full.summary()["warnings"] == said

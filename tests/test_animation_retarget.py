@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vitraj.animation import AnimationFileError, format_bvh, parse_bvh
+from vitraj.animation import AnimationFileError, RetargetWarning, format_bvh, parse_bvh
 from vitraj.animation.bvh import BVH
 from vitraj.animation.retarget import axes_rotation, load_retarget, model_height, parse_retarget, retarget
 from vitraj.animation.skeleton import build_wave_skeleton
@@ -171,7 +171,10 @@ def test_rest_pose_calibration(puppet):
     spec2 = wave_spec(extra="")
     spec2.calibration_frame = 40
     spec2.rest.update({"l_elbow": -1.0, "l_shoulder_pitch": 0.3})
-    r2 = retarget(clip, spec2, puppet, 0.01, duration=0.5, start=40 * clip.frame_time)
+    # (with w_r = 1e-12 nothing holds the upright head's yaw: it swings 1.56 rad in the
+    # first step, and the retarget says so)
+    with pytest.warns(RetargetWarning, match="neck_yaw jumps by 1.56 rad"):
+        r2 = retarget(clip, spec2, puppet, 0.01, duration=0.5, start=40 * clip.frame_time)
     kin = PointKinematics(puppet, [p for pair in spec2.pairs for p in pair.model], [])
     P, _ = kin.evaluate(spec2.rest_configuration(puppet), jacobian=False)
     rest_dirs = (P[1::2] - P[0::2]) / np.linalg.norm(P[1::2] - P[0::2], axis=1, keepdims=True)

@@ -26,7 +26,7 @@ naming the file and the line or key.
 """
 
 from .bvh import BVH, BVHJoint, euler_matrix, format_bvh, parse_bvh, read_bvh, write_bvh
-from .errors import AnimationFileError
+from .errors import AnimationFileError, RetargetWarning
 from .keyframes import Channel, Keyframe, KeyframeAnimation, animation_from_dict, load_animation, parse_animation
 from .loading import read_animation
 from .mapping import (
@@ -47,6 +47,7 @@ from .retarget import Retarget, RetargetResult, load_retarget, parse_retarget, r
 
 __all__ = [
     "AnimationFileError",
+    "RetargetWarning",
     "Keyframe", "Channel", "KeyframeAnimation",
     "load_animation", "parse_animation", "animation_from_dict", "read_animation",
     "BVH", "BVHJoint", "read_bvh", "parse_bvh", "write_bvh", "format_bvh", "euler_matrix",

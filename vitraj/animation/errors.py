@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["AnimationFileError", "SpanError"]
+__all__ = ["AnimationFileError", "SpanError", "RetargetWarning"]
 
 
 class AnimationFileError(ValueError):
@@ -55,3 +55,11 @@ class SpanError(AnimationFileError):
     def __init__(self, path, reason: str, *, problem_key: str):
         super().__init__(path, reason)
         self.problem_key = problem_key
+
+
+class RetargetWarning(UserWarning):
+    """A retargeted motion that runs but is likely not what the performer did: a joint
+    that jumps between two steps, or a calibration near a half turn (a wrong axis or a
+    pair's joints swapped). The message names the joint or pair, the time and the size;
+    :attr:`RetargetResult.warnings <vitraj.animation.retarget.RetargetResult>` keeps
+    them (``result.json``: ``retarget.warnings``)."""

@@ -7,7 +7,10 @@ points on the model's frames (e.g. the shoulder and the elbow of the marionette)
 For every time step the model's dynamic configurations are solved so that the
 model's segment directions best match the performer's (weighted least squares,
 damped Gauss-Newton over the model's kinematics, warm-started from the previous
-step), optionally with the root's position and heading (scaled by body height).
+step and also restarted with the joints at rest, the lower cost kept), optionally
+with the root's position and heading (scaled by body height). A retargeted joint
+that turns more than :data:`JUMP_RAD` in one step is warned about
+(:class:`~vitraj.animation.errors.RetargetWarning`, naming it, the time and the size).
 The result is the same :class:`~vitraj.animation.mapping.DesiredTrajectory` a
 channel :class:`~vitraj.animation.mapping.Mapping` gives, so the optimizer does
 not change; the channel map stays for clips whose joints already are the model's.
@@ -120,7 +123,7 @@ from ..dynamics.kinematics import PointKinematics
 from ..model.elements import Point
 from ._toml import Checker, describe, parse_toml_text, read_toml_file
 from .bvh import BVH
-from .errors import AnimationFileError
+from .errors import AnimationFileError, RetargetWarning
 from .mapping import (
     DEFAULT_FREE_NOMINAL,
     DEFAULT_FREE_WEIGHT,
@@ -144,7 +147,12 @@ __all__ = [
     "retarget",
     "axes_rotation",
     "model_height",
+    "JUMP_RAD",
 ]
+
+#: A retargeted joint that turns more than this in one step [rad] is warned about
+#: (50 rad/s at dt = 0.01 s; the real clips' largest otherwise is 0.1 rad, an elbow).
+JUMP_RAD = 0.5
 
 #: The second joint of a performer segment that means "the first joint's End Site".
 END_SITE = "End Site"
@@ -482,6 +490,8 @@ class RetargetResult:
     time_s : float
         Wall time of the solve (kernels already loaded).
     pair_names : tuple of str
+    warnings : list of str
+        What :class:`~vitraj.animation.errors.RetargetWarning` said (also warned).
     """
 
     desired: DesiredTrajectory
@@ -498,10 +508,11 @@ class RetargetResult:
     iterations: int
     time_s: float
     pair_names: tuple = field(default=())
+    warnings: list = field(default_factory=list)
 
     def summary(self) -> dict:
         """JSON-ready numbers."""
-        return {"rms_error_deg": self.rms_error_deg, "rms_error_by_pair_deg": self.rms_error_by_pair_deg,
+        return {"warnings": list(self.warnings), "rms_error_deg": self.rms_error_deg, "rms_error_by_pair_deg": self.rms_error_by_pair_deg,
                 "max_error_deg": float(self.errors_deg.max()), "calibration_deg": self.calibration_deg,
                 "scale_m_per_unit": self.scale, "performer_height": self.performer_height,
                 "model_height_m": self.model_height, "iterations": self.iterations,
@@ -522,6 +533,37 @@ def _performer_points(clip: BVH, pairs, frames_values: np.ndarray):
         else:
             out[:, i, 1] = W[:, clip.joint_index(p.performer[1]), :3, 3]
     return out, W
+
+
+def _jumps(model, M, qM, tau, start, time_scale, source) -> list:
+    """One line per retargeted rotation that turns more than :data:`JUMP_RAD` in a step:
+    the joint, the (first) time, the size and how often."""
+    out = []
+    of = f"{Path(source).name}: " if source else ""
+    for c, j in enumerate(M):
+        frame = model.frame(model.configs[j].frame)
+        if not frame.is_rotation or len(tau) < 2:
+            continue
+        step = np.abs(np.diff(qM[:, c]))
+        big = np.flatnonzero(step > JUMP_RAD)
+        if not big.size:
+            continue
+        k = int(big[np.argmax(step[big])])
+        clip_t = start + tau[k] / time_scale
+        more = f" ({big.size} such jumps, the first at {tau[big[0]]:.2f} s)" if big.size > 1 else ""
+        out.append(f"{of}retargeted {model.config_names[j]} jumps by {step[k]:.2f} rad ({np.degrees(step[k]):.0f} deg) "
+                   f"in one step at {tau[k]:.2f} s of the run (clip time {clip_t:.2f} s){more}: its segment "
+                   "directions there fit two poses about equally (e.g. a head tilted sideways on a neck without "
+                   "roll), and the desired motion switches between them")
+    return out
+
+
+def _warn(notes) -> list:
+    import warnings
+
+    for note in notes:
+        warnings.warn(note, RetargetWarning, stacklevel=3)
+    return list(notes)
 
 
 def _unit(v):
@@ -673,19 +715,12 @@ def retarget(clip: BVH, spec: Retarget, model, dt: float, duration: float | None
         g += w_reg * lin[len(root_cols):]
         return Jd.T @ Jd + H_lin, g
 
-    t0 = time.perf_counter()
-    n1 = len(tau)
-    qM = np.empty((n1, nM))
-    dirs = np.empty_like(targets)
-    q = q_rest.copy()
-    iterations = 0
-    eye = np.eye(nM)
-    for k in range(n1):
+    def solve(q, k):
+        """Damped Gauss-Newton from ``q`` at step ``k``: (q, directions, cost, iterations)."""
         mu = 0.0                    # Gauss-Newton (w_r > 0 keeps J^T J definite); damped once a step fails
-        if k >= 2:                  # warm start: the previous step, extrapolated linearly
-            q[M] = 2.0 * qM[k - 1] - qM[k - 2]
         r, d, Jd, lin, qm = residual(q, k)
         cost = r @ r + lin @ lin
+        its = 0
         for _ in range(spec.max_iterations):
             H, g = normal_equations(r, Jd, lin, qm)
             while True:
@@ -697,16 +732,48 @@ def retarget(clip: BVH, spec: Retarget, model, dt: float, duration: float | None
                 if ct <= cost or mu > 1e12:
                     break
                 mu = max(10.0 * mu, spec.damping)
-            iterations += 1
+            its += 1
             small = np.abs(step).max() <= spec.tolerance
             if ct <= cost:
                 q, r, d, Jd, lin, qm, cost = qt, rt, dt_, Jt, lt, qmt, ct
                 mu = mu / 3.0 if mu > 1e-12 else 0.0
             if small or mu > 1e12:
                 break
+        return q, d, cost, its
+
+    # the joints (not the root) restart from the rest pose at every step as well: a
+    # direction alone does not tell some poses apart (a head up through a yaw-pitch neck:
+    # (yaw, pitch) and (yaw + pi, -pitch)), and the warm start alone can drift onto the
+    # far branch and stay there; the lower cost, which the regularization toward rest
+    # decides between such twins, wins (docs/motion-capture.md, section 2)
+    joints = np.array([j not in set(root_cols.tolist()) for j in range(nM)])
+    # ... by a margin, so that twins about equally far from rest (a neck turned +-90 deg)
+    # do not take turns: the regularization's difference between a joint at 3 pi/4 and
+    # its twin at pi/4 (cost here is twice eq. (3))
+    switch = spec.regularization * (np.pi ** 2 / 2.0)
+    t0 = time.perf_counter()
+    n1 = len(tau)
+    qM = np.empty((n1, nM))
+    dirs = np.empty_like(targets)
+    q = q_rest.copy()
+    iterations = 0
+    eye = np.eye(nM)
+    for k in range(n1):
+        if k >= 2:                  # warm start: the previous step, extrapolated linearly
+            q[M] = 2.0 * qM[k - 1] - qM[k - 2]
+        q, d, cost, its = solve(q, k)
+        iterations += its
+        if k >= 1 and joints.any():
+            cold = q.copy()
+            cold[np.asarray(M)[joints]] = q_rest[np.asarray(M)[joints]]
+            qc, dc, cc, its = solve(cold, k)
+            iterations += its
+            if cc < cost - switch:
+                q, d, cost = qc, dc, cc
         qM[k] = q[M]
         dirs[k] = d
     elapsed = time.perf_counter() - t0
+    notes = _jumps(model, M, qM, tau, start, time_scale, clip.source)
 
     # the desired trajectory: solved columns with spline derivatives, free ones nominal
     cfg = list(model.config_names)
@@ -743,7 +810,7 @@ def retarget(clip: BVH, spec: Retarget, model, dt: float, duration: float | None
                           rms_error_by_pair_deg={n: float(np.sqrt(np.mean(e ** 2))) for n, e in zip(names, err.T)},
                           calibration_deg=cal, scale=float(scale), performer_height=float(h_perf),
                           model_height=float(h_model), heading=heading, iterations=iterations,
-                          time_s=elapsed, pair_names=names)
+                          time_s=elapsed, pair_names=names, warnings=_warn(notes))
 
 
 # ------------------------------------------------------------------ reading
