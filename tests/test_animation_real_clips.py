@@ -171,3 +171,29 @@ def test_louise_head_stays_on_the_branch_near_rest_whatever_the_start(puppet):
     assert said[0].startswith("louise.bvh: retargeted neck_yaw jumps by 3.06 rad (175 deg) in one step at 6.11 s")
     assert "neck_pitch jumps by 0.86 rad" in said[1]
     assert full.summary()["warnings"] == said
+
+
+@pytest.mark.parametrize("edit,pairs", [
+    (('forward = "+z"', 'forward = "-z"'),
+     ["pelvis", "left upper arm", "left forearm", "right upper arm", "right forearm"]),
+    (('performer = ["LeftKnee", "LeftAnkle"]', 'performer = ["LeftAnkle", "LeftKnee"]'), ["left shin"]),
+])
+def test_a_calibration_near_a_half_turn_is_warned_about(puppet, tmp_path, edit, pairs):
+    """A wrong performer.forward sign, or a pair's joints swapped, ran silently: the
+    calibrations took 180 deg and the hips and knees bent backwards."""
+    from vitraj.animation import RetargetWarning
+
+    text = (MODELS / "louise_marionette3d.retarget.toml").read_text()
+    assert text.count(edit[0]) == 1
+    path = tmp_path / "edited.retarget.toml"
+    path.write_text(text.replace(*edit))
+    spec = load_retarget(path)
+    clip = read_bvh(DATA / "louise.bvh", translation=spec.translation)
+    with pytest.warns(RetargetWarning) as caught:
+        r = retarget(clip, spec, puppet, 0.01, duration=0.1, start=10.0)
+    said = [str(w.message) for w in caught if "calibration" in str(w.message)]
+    assert [name for name in r.pair_names if any(f"pair {name!r}" in m for m in said)] == pairs
+    for name in pairs:
+        assert r.calibration_deg[name] == pytest.approx(180.0, abs=1.0)
+    assert all("performer.forward = " in m and ".performer) is likely wrong" in m and str(path) in m for m in said)
+    assert said[0].startswith("louise.bvh: pair ")

@@ -148,6 +148,7 @@ __all__ = [
     "axes_rotation",
     "model_height",
     "JUMP_RAD",
+    "HALF_TURN_DEG",
 ]
 
 #: A retargeted joint that turns more than this in one step [rad] is warned about
@@ -558,6 +559,29 @@ def _jumps(model, M, qM, tau, start, time_scale, source) -> list:
     return out
 
 
+#: A pair whose calibration turns more than this [deg] is warned about: the performer's
+#: segment points away from the model's in the calibration pose, as a wrong forward axis
+#: or a pair's joints swapped make it (180 deg); a limb bent a right angle in the
+#: calibration pose against a straight one at rest is a legitimate 90 deg.
+HALF_TURN_DEG = 135.0
+
+
+def _half_turns(spec, C, source) -> list:
+    """One line per pair whose calibration rotation is over :data:`HALF_TURN_DEG`."""
+    out = []
+    of = f"{Path(source).name}: " if source else ""
+    for i, (p, c) in enumerate(zip(spec.pairs, C)):
+        deg = float(np.degrees(np.arccos(np.clip((np.trace(c) - 1) / 2, -1, 1))))
+        if deg > HALF_TURN_DEG:
+            where = f" ({spec.source})" if spec.source else ""
+            out.append(f"{of}pair {p.name!r}{where}: its calibration turns the performer's segment "
+                       f"{p.performer[0]} -> {p.performer[1]} by {deg:.0f} deg onto the model's, so in the "
+                       "calibration pose they point apart: the performer's forward or up axis "
+                       f"(performer.forward = {spec.performer_axes[0]!r}, up = {spec.performer_axes[1]!r}) "
+                       f"or the order of the pair's joints ({p.key or f'pair[{i}]'}.performer) is likely wrong")
+    return out
+
+
 def _warn(notes) -> list:
     import warnings
 
@@ -773,7 +797,7 @@ def retarget(clip: BVH, spec: Retarget, model, dt: float, duration: float | None
         qM[k] = q[M]
         dirs[k] = d
     elapsed = time.perf_counter() - t0
-    notes = _jumps(model, M, qM, tau, start, time_scale, clip.source)
+    notes = _half_turns(spec, C, clip.source) + _jumps(model, M, qM, tau, start, time_scale, clip.source)
 
     # the desired trajectory: solved columns with spline derivatives, free ones nominal
     cfg = list(model.config_names)
