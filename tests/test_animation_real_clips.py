@@ -197,3 +197,18 @@ def test_a_calibration_near_a_half_turn_is_warned_about(puppet, tmp_path, edit, 
         assert r.calibration_deg[name] == pytest.approx(180.0, abs=1.0)
     assert all("performer.forward = " in m and ".performer) is likely wrong" in m and str(path) in m for m in said)
     assert said[0].startswith("louise.bvh: pair ")
+
+
+def test_walk_heading_is_what_the_retarget_file_says():
+    """models/walk_marionette3d.retarget.toml's comment: heading -10.4 to +7.6 deg over
+    frames 1-343, -9.8 deg at frame 1 (it said "within 6 deg")."""
+    from vitraj.animation.retarget import _twist_angle
+
+    b = read_bvh(DATA / "walk.bvh")
+    H = np.degrees(np.unwrap(_twist_angle(b.world_transforms()[:, 0, :3, :3], np.array([0.0, 1.0, 0.0]))))
+    assert H[0] == 0.0 and H[1] == pytest.approx(-9.8, abs=0.05)
+    assert H[1:].min() == pytest.approx(-10.4, abs=0.05) and H[1:].max() == pytest.approx(7.6, abs=0.05)
+    assert (H[1:] - H[1]).min() == pytest.approx(-0.6, abs=0.05)
+    assert (H[1:] - H[1]).max() == pytest.approx(17.3, abs=0.05)
+    text = (MODELS / "walk_marionette3d.retarget.toml").read_text()
+    assert "-10.4 to +7.6 deg" in text and "-0.6 to +17.3 deg" in text
