@@ -91,3 +91,124 @@ def test_shipped_retarget_files_on_the_real_clips(puppet, name, start, calibrati
     # the root follows its displacement and heading from step 0: it starts near rest
     # (the pelvis pair also turns it)
     assert r.desired["torso_z"][0] == pytest.approx(0.4, abs=1e-3) and abs(r.desired["torso_yaw"][0]) < 0.1
+
+
+def _without_frame_0(path, tmp_path):
+    """The clip file with its first frame line deleted (``Frames:`` one less): the same
+    file as the performer would have written it from frame 1 on."""
+    lines = path.read_text().splitlines(keepends=True)
+    m = next(i for i, s in enumerate(lines) if s.strip() == "MOTION")
+    n = int(lines[m + 1].split(":")[1])
+    lines[m + 1] = f"Frames: {n - 1}\n"
+    out = tmp_path / f"{path.stem}_from1.bvh"
+    out.write_text("".join(lines[:m + 3] + lines[m + 4:]))
+    return out
+
+
+def test_frames_before_the_start_do_not_shape_the_retargeted_motion(puppet, tmp_path):
+    """The walk's frame 0 is a T-pose; a run from frame 1 (t = 1/120 s) retargets as the
+    clip with frame 0 deleted does from 0 s. Through one spline over the whole clip the
+    T-pose bent the first steps: r_shoulder_roll -0.0356 against -0.0203 at step 1 and
+    a desired rate of -6.1 against 0.23 rad/s at t = 0."""
+    spec = load_retarget(MODELS / "walk_marionette3d.retarget.toml")
+    full = read_bvh(DATA / "walk.bvh", translation=spec.translation)
+    cut = read_bvh(_without_frame_0(DATA / "walk.bvh", tmp_path), translation=spec.translation)
+    np.testing.assert_array_equal(cut.frames, full.frames[1:])
+    a = retarget(full, spec, puppet, 0.01, duration=0.5, start=1 / 120)
+    b = retarget(cut, spec, puppet, 0.01, duration=0.5, start=0.0)
+    # the frame time is 0.0083333 s, so 1/120 s is 3.3e-8 s past frame 1: the runs differ only by that
+    np.testing.assert_allclose(a.desired.q, b.desired.q, atol=1e-6)
+    np.testing.assert_allclose(a.desired.dq, b.desired.dq, atol=1e-3)
+    assert a.desired["r_shoulder_roll"][1] == pytest.approx(-0.0203, abs=1e-4)
+    assert abs(a.desired.dq[0, list(puppet.config_names).index("r_shoulder_roll")]) < 0.5
+
+
+def test_frames_before_the_start_do_not_shape_a_channel_map(tmp_path):
+    """The mapping path: the walk's right arm channels mapped straight onto the puppet's
+    shoulder, read from frame 1 of the clip and from the clip with frame 0 deleted."""
+    from vitraj.animation import desired_trajectory, parse_mapping, read_animation
+
+    mapping = parse_mapping('[[map]]\nchannel = "RightArm.Zrotation"\nconfig = "r_shoulder_roll"\n'
+                            '[[map]]\nchannel = "RightArm.Xrotation"\nconfig = "r_shoulder_pitch"\n')
+    names = ["r_shoulder_roll", "r_shoulder_pitch"]
+    a = desired_trajectory(read_animation(DATA / "walk.bvh"), mapping, names, 0.01, duration=0.5, start=1 / 120)
+    b = desired_trajectory(read_animation(_without_frame_0(DATA / "walk.bvh", tmp_path)), mapping, names, 0.01,
+                           duration=0.5, start=0.0)
+    np.testing.assert_allclose(a.q, b.q, atol=1e-6)
+    np.testing.assert_allclose(a.dq, b.dq, atol=1e-3)
+    np.testing.assert_allclose(a.ddq, b.ddq, atol=0.5)
+    # the file's own values at frame 1 (degrees), and the rate between frames 1 and 2
+    walk = read_bvh(DATA / "walk.bvh")
+    assert a.q[0, 0] == pytest.approx(np.deg2rad(walk.channel("RightArm.Zrotation")[1]), abs=1e-6)
+
+
+def test_louise_head_stays_on_the_branch_near_rest_whatever_the_start(puppet):
+    """A head direction on the yaw-pitch neck fits (yaw, pitch) and (yaw + pi, -pitch).
+    From 0 s the warm start used to drift onto the far twin (neck_yaw 3.95 rad at 7 s,
+    then 2.40 ... 1.91, -0.29 at 8.05-8.09 s: a 2.2 rad jump in one step) while the run
+    from 7 s kept the near one; now both give the same head from 7 s on, and the one
+    switch left (6.11 s, where the head's sideways tilt makes both twins about as far
+    from rest) is warned about, naming the joint, the time and the size."""
+    from vitraj.animation import RetargetWarning
+    from vitraj.animation.retarget import JUMP_RAD
+
+    spec = load_retarget(MODELS / "louise_marionette3d.retarget.toml")
+    clip = read_bvh(DATA / "louise.bvh", translation=spec.translation)
+    with pytest.warns(RetargetWarning) as caught:
+        full = retarget(clip, spec, puppet, 0.01, duration=9.0, start=0.0)
+    late = retarget(clip, spec, puppet, 0.01, duration=2.0, start=7.0)
+    assert not late.warnings
+    for name in ("neck_yaw", "neck_pitch", "l_shoulder_roll", "r_knee"):
+        np.testing.assert_allclose(full.desired[name][700:], late.desired[name], atol=0.01, err_msg=name)
+    yaw = full.desired["neck_yaw"]
+    assert abs(yaw[700]) < 1.0 and yaw[809] == pytest.approx(-0.289, abs=0.01)
+    assert np.abs(np.diff(yaw[700:])).max() < 0.2            # was 2.2 at 8.09 s
+    # the warning: the one jump left, at 6.11 s, by 3.06 rad
+    steps = np.abs(np.diff(yaw))
+    assert np.flatnonzero(steps > JUMP_RAD).tolist() == [611]
+    said = [str(w.message) for w in caught]
+    assert said == full.warnings and len(said) == 2
+    assert said[0].startswith("louise.bvh: retargeted neck_yaw jumps by 3.06 rad (175 deg) in one step at 6.11 s")
+    assert "neck_pitch jumps by 0.86 rad" in said[1]
+    assert full.summary()["warnings"] == said
+
+
+@pytest.mark.parametrize("edit,pairs", [
+    (('forward = "+z"', 'forward = "-z"'),
+     ["pelvis", "left upper arm", "left forearm", "right upper arm", "right forearm"]),
+    (('performer = ["LeftKnee", "LeftAnkle"]', 'performer = ["LeftAnkle", "LeftKnee"]'), ["left shin"]),
+])
+def test_a_calibration_near_a_half_turn_is_warned_about(puppet, tmp_path, edit, pairs):
+    """A wrong performer.forward sign, or a pair's joints swapped, ran silently: the
+    calibrations took 180 deg and the hips and knees bent backwards."""
+    from vitraj.animation import RetargetWarning
+
+    text = (MODELS / "louise_marionette3d.retarget.toml").read_text()
+    assert text.count(edit[0]) == 1
+    path = tmp_path / "edited.retarget.toml"
+    path.write_text(text.replace(*edit))
+    spec = load_retarget(path)
+    clip = read_bvh(DATA / "louise.bvh", translation=spec.translation)
+    with pytest.warns(RetargetWarning) as caught:
+        r = retarget(clip, spec, puppet, 0.01, duration=0.1, start=10.0)
+    said = [str(w.message) for w in caught if "calibration" in str(w.message)]
+    assert [name for name in r.pair_names if any(f"pair {name!r}" in m for m in said)] == pairs
+    for name in pairs:
+        assert r.calibration_deg[name] == pytest.approx(180.0, abs=1.0)
+    assert all("performer.forward = " in m and ".performer) is likely wrong" in m and str(path) in m for m in said)
+    assert said[0].startswith("louise.bvh: pair ")
+
+
+def test_walk_heading_is_what_the_retarget_file_says():
+    """models/walk_marionette3d.retarget.toml's comment: heading -10.4 to +7.6 deg over
+    frames 1-343, -9.8 deg at frame 1 (it said "within 6 deg")."""
+    from vitraj.animation.retarget import _twist_angle
+
+    b = read_bvh(DATA / "walk.bvh")
+    H = np.degrees(np.unwrap(_twist_angle(b.world_transforms()[:, 0, :3, :3], np.array([0.0, 1.0, 0.0]))))
+    assert H[0] == 0.0 and H[1] == pytest.approx(-9.8, abs=0.05)
+    assert H[1:].min() == pytest.approx(-10.4, abs=0.05) and H[1:].max() == pytest.approx(7.6, abs=0.05)
+    assert (H[1:] - H[1]).min() == pytest.approx(-0.6, abs=0.05)
+    assert (H[1:] - H[1]).max() == pytest.approx(17.3, abs=0.05)
+    text = (MODELS / "walk_marionette3d.retarget.toml").read_text()
+    assert "-10.4 to +7.6 deg" in text and "-0.6 to +17.3 deg" in text

@@ -554,17 +554,23 @@ class BVH:
         names = self.channel_names if channels is None else self.select(channels)
         cols = [self.channel_index(n) for n in names]
         vals = self.frames[:, cols].copy()
+        turns = np.zeros_like(vals)   # what unwrapping added, so that a window can start at the file's value
         for k, n in enumerate(names):
             if positions == "local" and n.endswith("position") and self.translation == "add":
                 joint, chan = n.rsplit(".", 1)
                 vals[:, k] += self.joint(joint).offset["XYZ".index(chan[0])]
             if n.endswith("rotation"):
                 if unwrap and len(vals) > 1:
+                    raw = vals[:, k].copy()
                     vals[:, k] = np.rad2deg(np.unwrap(np.deg2rad(vals[:, k])))
+                    turns[:, k] = np.round((vals[:, k] - raw) / 360.0) * 360.0
                 if radians:
                     vals[:, k] = np.deg2rad(vals[:, k])
-        return SampledAnimation(self.times, vals, names, interpolation=interpolation,
+                    turns[:, k] = np.deg2rad(turns[:, k])
+        anim = SampledAnimation(self.times, vals, names, interpolation=interpolation,
                                 name=Path(self.source).stem if self.source else "")
+        anim._unwrap_turns = turns   # used by SampledAnimation.window
+        return anim
 
     @classmethod
     def from_animation(cls, joints: Sequence[BVHJoint], animation, frame_time: float,
@@ -707,7 +713,8 @@ class _Lines:
                     cur.append(tok)
             if cur:
                 self.items.append((n, cur))
-            if toks and toks[0] == "MOTION":
+            # MOTION starts the line, or follows the hierarchy's closing brace on it ("} MOTION")
+            if any(t == "MOTION" and (k == 0 or toks[k - 1] in "{}") for k, t in enumerate(toks)):
                 self.motion_line = n
                 break
 
@@ -887,12 +894,16 @@ def parse_bvh(text: str, source: str | None = None, translation: str = "auto") -
         raise lines.error(ln, f"frame time {m.group(1)!r} is not a number") from None
     if not (np.isfinite(frame_time) and frame_time > 0):
         raise lines.error(ln, f"frame time must be > 0, got {m.group(1)}")
+    # the frame lines present, counted before anything is allocated: a 'Frames:' count
+    # the file does not back (a damaged or hand-edited header) is an error, not a huge array
+    present = [n for n in range(i + 1, len(raw) + 1) if raw[n - 1].strip()]
+    if n_frames > len(present) and nchan > 0:
+        raise lines.error(len(raw), f"'Frames:' declares {n_frames} frames but the file has "
+                          f"{len(present)} frame lines")
     frames = np.zeros((n_frames, nchan))
     k = 0
-    for lineno in range(i + 1, len(raw) + 1):
+    for lineno in present:
         toks = raw[lineno - 1].split()
-        if not toks:
-            continue
         if k >= n_frames:
             raise lines.error(lineno, f"more frame lines than the {n_frames} declared by "
                               "'Frames:'")
@@ -908,9 +919,6 @@ def parse_bvh(text: str, source: str | None = None, translation: str = "auto") -
         if not np.all(np.isfinite(frames[k])):
             raise lines.error(lineno, f"frame {k} has a non-finite value")
         k += 1
-    if k < n_frames and nchan > 0:
-        raise lines.error(len(raw), f"'Frames:' declares {n_frames} frames but the file has "
-                          f"{k}")
     clip = BVH(joints, frame_time, frames, source=source)
     if translation == "auto":
         clip.detection = detect_translation(clip)
@@ -936,10 +944,19 @@ def read_bvh(path, translation: str = "auto") -> BVH:
     Raises
     ------
     AnimationFileError
-        For malformed content, naming the file, line and reason.
+        For malformed content, naming the file, line and reason; also for a
+        path that does not exist (``PATH: not found``), is a directory or
+        cannot be read.
     """
     path = Path(path)
-    raw = path.read_bytes()
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise AnimationFileError(path, "not found") from None
+    except IsADirectoryError:
+        raise AnimationFileError(path, "is a directory, not a BVH file") from None
+    except OSError as exc:
+        raise AnimationFileError(path, f"cannot read the file: {exc.strerror or exc}") from None
     try:  # UTF-8 (a byte-order mark dropped), else Latin-1, which older exporters write
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError:
