@@ -323,3 +323,18 @@ def test_a_performer_segment_of_no_length_is_named(puppet):
     with pytest.raises(AnimationFileError, match=r": pair\[\d+\]\.performer: joints 'LeftUpperArm' and "
                        r"'LeftForearm' are at the same point"):
         retarget(flat, wave_spec(), puppet, 0.01, duration=0.1)
+
+
+def test_a_window_starting_just_before_a_frame_starts_at_that_frame():
+    """A span starting a hundredth of a frame or less before a frame reads from that frame
+    (the README's walk command starts at 0.0083 s, 0.004 of a frame before frame 1, to
+    read from frame 1, not from the calibration pose at frame 0); further before, from the
+    frame before."""
+    from vitraj.animation.resample import SampledAnimation
+
+    times = np.arange(8) / 120
+    values = np.column_stack([np.r_[5.0, np.arange(1.0, 8.0)]])  # sample 0 off the line, as a T-pose
+    anim = SampledAnimation(times, values, ["x"])
+    assert anim.window(0.0083, 0.04).times[0] == pytest.approx(1 / 120)
+    assert anim.window(1 / 120 - 0.02 / 120, 0.04).times[0] == 0.0
+    np.testing.assert_allclose(anim.window(0.0083, 0.04).evaluate(np.array([1 / 120, 2 / 120]))[:, 0], [1.0, 2.0])

@@ -102,12 +102,18 @@ class SampledAnimation:
     #: Samples a :meth:`window` keeps at least (when the animation has them): four make
     #: the not-a-knot cubic a true cubic spline rather than one parabola or line.
     WINDOW_MIN_SAMPLES = 4
+    #: A span starting less than this fraction of a sample period before a sample starts
+    #: the window at that sample (its first step extrapolates that little): the walk's
+    #: problem file starts at 0.0083 s, 0.004 of a frame before frame 1 (1/120 s), to
+    #: read from frame 1, not from the calibration pose at frame 0.
+    WINDOW_SNAP = 0.01
 
     def window(self, t0: float, t1: float) -> SampledAnimation:
         """The animation refitted on only the samples a span ``[t0, t1]`` reads.
 
-        The samples kept run from the one at or just before ``t0`` to the one at or
-        just after ``t1`` (further samples after it, up to :attr:`WINDOW_MIN_SAMPLES`
+        The samples kept run from the one at or just before ``t0`` (or just after it,
+        when ``t0`` is less than :attr:`WINDOW_SNAP` of a sample period before it) to
+        the one at or just after ``t1`` (further samples after it, up to :attr:`WINDOW_MIN_SAMPLES`
         in all, when the span lies within fewer), so samples before ``t0`` do not
         shape the interpolation: a spline through the whole clip carries, e.g., a
         capture's reference pose at frame 0 into the motion from frame 1 on. Channels
@@ -125,7 +131,8 @@ class SampledAnimation:
             Same channels, interpolation and name; ``self`` when every sample is kept.
         """
         n = len(self.times)
-        i0 = int(np.clip(np.searchsorted(self.times, t0, side="right") - 1, 0, n - 1))
+        snap = self.WINDOW_SNAP * float(np.median(np.diff(self.times))) if n > 1 else 0.0
+        i0 = int(np.clip(np.searchsorted(self.times, t0 + snap, side="right") - 1, 0, n - 1))
         i1 = int(np.clip(np.searchsorted(self.times, t1, side="left"), i0, n - 1))
         i1 = min(max(i1, i0 + self.WINDOW_MIN_SAMPLES - 1), n - 1)
         if i0 == 0 and i1 == n - 1:
