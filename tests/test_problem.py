@@ -190,3 +190,12 @@ def test_shipped_motion_capture_problems_follow_their_hooks():
         ox = [model.config_names.index(n) for n in ("head_string_x", "back_string_x")]
         moved[follow] = float(np.ptp(q[:, ox], axis=0).max())
     assert moved[False] == 0.0 and moved[True] > 0.1     # the walk travels 0.8 m/s: 0.4 m in 0.5 s
+
+
+def test_an_error_inside_a_list_value_names_who_gave_the_list():
+    """An error at an index of an overridden list value (``optimizer.schedule[0][0]``)
+    names the override's source and label, not the base problem file."""
+    with pytest.raises(ProblemFileError) as info:
+        load_problem(default_problem_path()).with_overrides(
+            {"optimizer.schedule": [["fly", 3]]}, source="s.sweep.toml", labels={"optimizer.schedule": "axis[0]"})
+    assert str(info.value).startswith("s.sweep.toml: axis[0][0][0]: 'fly' is not one of"), str(info.value)

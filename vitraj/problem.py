@@ -25,6 +25,7 @@ import hashlib
 import inspect
 import json
 import math
+import re
 from pathlib import Path
 
 from .animation._toml import Checker, describe
@@ -149,14 +150,21 @@ class _Origins:
         self.labels = {}  # dotted key -> (source, label)
 
     def locate(self, key: str | None):
+        """``(source, label)`` of the value at the dotted ``key`` (e.g.
+        ``optimizer.schedule[0][0]``): the source and label of its longest prefix that
+        has one (list indices and dotted parts stripped from the end, one at a time),
+        followed by the rest of the key; else the problem's own source and ``key``."""
         k = key or ""
         while True:
             if k in self.labels:
                 src, label = self.labels[k]
                 return src, label + (key[len(k):] if key and len(key) > len(k) else "")
-            if "." not in k:
-                break
-            k = k.rsplit(".", 1)[0]
+            shorter = re.sub(r"\[\d+\]$", "", k)
+            if shorter == k:
+                if "." not in k:
+                    break
+                shorter = k.rsplit(".", 1)[0]
+            k = shorter
         return self.source, key
 
 
