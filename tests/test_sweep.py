@@ -252,6 +252,8 @@ BAD = [
     ("duplicate", '[[axis]]\nkey = "dt"\nvalues = [0.01, 0.01]\n',
      "s.sweep.toml: axis: cases 'dt=0.01' and 'dt=0.01' are the same problem"),
     ("base", 'base = "nowhere.problem.toml"\n', "s.sweep.toml: base: no such problem file"),
+    ("schedule value", '[[axis]]\nkey = "optimizer.schedule"\nvalues = [[["fly", 3]]]\n',
+     "s.sweep.toml: axis[0].values[0] (optimizer.schedule)[0][0]: 'fly' is not one of"),
     ("problem", '[problem]\nspeed = 1\n', "s.sweep.toml: problem.speed: unknown key"),
     ("problem value", '[problem.weights]\nterminal = -1\n', "s.sweep.toml: problem.weights.terminal: must be >= 0"),
     ("run", '[run]\nfigures = "yes"\n', "s.sweep.toml: run.figures: expected true or false"),
@@ -295,3 +297,273 @@ values = ["auto", "{ROOT / 'models' / 'stand_bench.toml'}"]
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "stand_bench.toml: axis[0].drives" in err and "case stand=stand_bench.toml" in err
     assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------ review of `vitraj sweep`
+TWO = 'name = "two"\n' + SHORT + """
+[[axis]]
+key = "weights.input"
+values = [0.1, 1.0]
+[run]
+recording = false
+"""
+
+
+@pytest.fixture
+def inproc():
+    """An in-process Dask cluster (one worker thread): its cases run in this process,
+    so a test can make vitraj.api.run fail for a case whose key stays the same."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        yield cluster.scheduler_address
+
+
+def test_an_out_path_with_dotdot_is_checked_where_it_leads(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mydata").mkdir()
+    (tmp_path / "mydata" / "results.csv").write_text("mine")
+    path = sweep_file(tmp_path, TWO)
+    assert main(["sweep", str(path), "--workers", "1", "--out", str(tmp_path / "nope" / ".." / "mydata")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{tmp_path / 'mydata'}: refusing to write a sweep" in err
+    assert (tmp_path / "mydata" / "results.csv").read_text() == "mine" and not (tmp_path / "nope").exists()
+    assert main(["sweep", str(path), "--out", str(tmp_path / "sub" / ".." / "..")]) == 2
+    assert "must not be the current directory or one of its parents" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["../../models", "a/b", ".", "..", ""])
+def test_a_sweep_name_must_be_a_plain_directory_name(tmp_path, name):
+    path = sweep_file(tmp_path, f'name = "{name}"\n' + SHORT)
+    with pytest.raises(SweepFileError) as info:
+        load_sweep(path)
+    assert str(info.value).startswith(f"{path}: name: must be a plain directory name"), str(info.value)
+
+
+def test_a_case_that_fails_when_run_again_is_failed_and_its_old_result_kept_aside(tmp_path, inproc, monkeypatch,
+                                                                                    capsys):
+    path = sweep_file(tmp_path, TWO)
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", inproc, "-q"]) == 0
+    sweep = load_sweep(path)
+    bad = sweep.cases[1]
+    old = (out / "cases" / bad.dirname / "result.npz").read_bytes()
+    import vitraj.api
+
+    real = vitraj.api.run
+
+    def run(problem, *a, **k):
+        if problem["weights.input"] == 1.0:
+            raise RuntimeError("the new run fails")
+        return real(problem, *a, **k)
+
+    monkeypatch.setattr(vitraj.api, "run", run)
+    capsys.readouterr()
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", inproc, "--force"]) == 1
+    captured = capsys.readouterr()
+    assert "case input=1.0 failed: RuntimeError: the new run fails" in captured.out
+    assert f"the earlier results of the 1 failed case(s) run again are kept in {out / 'previous'}" in captured.out
+    assert "1 of 2 cases failed" in captured.err
+    rows = table(out)
+    assert [r["status"] for r in rows] == ["ok", "failed"] and rows[1]["result"] is None
+    assert rows[1]["cost"] is None and "the new run fails" in rows[1]["error"]
+    # the old result is not where the new one belongs, but it is not lost
+    assert not (out / "cases" / bad.dirname).exists()
+    assert (out / "previous" / bad.dirname / "result.npz").read_bytes() == old
+    # a later run that succeeds replaces it (the earlier result is removed)
+    monkeypatch.setattr(vitraj.api, "run", real)
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", inproc, "-q"]) == 0
+    assert [r["status"] for r in table(out)] == ["ok", "ok"]
+    assert not (out / "previous" / bad.dirname).exists()
+
+
+def test_a_failure_record_wins_over_a_result_left_in_place(tmp_path, inproc):
+    """A case whose last attempt failed is failed even if a result of an earlier attempt
+    is still in its directory (e.g. the worker died before moving it aside)."""
+    from vitraj.sweep import _write_json, collect
+
+    path = sweep_file(tmp_path, TWO)
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", inproc, "-q"]) == 0
+    sweep = load_sweep(path)
+    _write_json(out / "failed" / f"{sweep.cases[0].dirname}.json", {"status": "failed", "error": "KilledWorker: x"})
+    rows, _ = collect(sweep, out)
+    assert [r["status"] for r in rows] == ["failed", "ok"] and rows[0]["error"] == "KilledWorker: x"
+
+
+def test_a_directory_of_another_sweep_or_one_in_use_is_refused(tmp_path, inproc, capsys):
+    out = tmp_path / "out"
+    a = sweep_file(tmp_path, TWO, "a.sweep.toml")
+    assert main(["sweep", str(a), "--out", str(out), "--scheduler", inproc, "-q"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    (tmp_path / "elsewhere").mkdir()
+    other = sweep_file(tmp_path / "elsewhere", TWO.replace("0.1, 1.0", "0.3"), "a.sweep.toml")
+    for flags in ([], ["--force"]):
+        assert main(["sweep", str(other), "--out", str(out), "--scheduler", inproc, *flags]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"{out}: holds the sweep of another file ({a})" in err
+        assert "choose another --out" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    # the same file, edited (an axis value more), is the same sweep: it resumes
+    a.write_text(TWO.replace("0.1, 1.0", "0.1, 1.0, 2.0"))
+    assert main(["sweep", str(a), "--out", str(out), "--scheduler", inproc]) == 0
+    assert "3 cases, 2 finished already" in capsys.readouterr().out
+    # a sweep running in it now (its lock held) is refused; a dead process's lock is not
+    from vitraj.sweep import SWEEP_LOCK, _Lock
+
+    with _Lock(out):
+        assert main(["sweep", str(a), "--out", str(out), "--scheduler", inproc]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"{out}: another sweep is running in it (pid {os.getpid()} " in err
+    (out / SWEEP_LOCK).write_text("999999999 somewhere\n")
+    assert main(["sweep", str(a), "--out", str(out), "--scheduler", inproc, "-q"]) == 0
+
+
+def test_run_options_added_on_resume_are_computed(tmp_path, inproc, capsys):
+    path = sweep_file(tmp_path, TWO)
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", inproc, "-q"]) == 0
+    assert [r["replay_cost"] for r in table(out)] == [None, None]
+    path.write_text(TWO.replace("recording = false", "recording = false\nreplay_cost = true"))
+    capsys.readouterr()
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", inproc]) == 0
+    text = capsys.readouterr().out
+    assert "2 cases, 0 finished already" in text
+    assert text.count("its result was made without the [run] option(s) replay_cost; running it again") == 2
+    rows = table(out)
+    assert all(isinstance(r["replay_cost"], float) and r["replay_cost"] > 0 for r in rows)
+    # options asked for no more (replay_cost dropped again) keep the results
+    path.write_text(TWO)
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", inproc]) == 0
+    assert "2 cases, 2 finished already" in capsys.readouterr().out
+
+
+def test_a_damaged_case_result_is_run_again(tmp_path, inproc, capsys):
+    path = sweep_file(tmp_path, TWO)
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", inproc, "-q"]) == 0
+    case = load_sweep(path).cases[0]
+    npz = out / "cases" / case.dirname / "result.npz"
+    npz.write_bytes(npz.read_bytes()[:100])
+    capsys.readouterr()
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", inproc]) == 0
+    text = capsys.readouterr().out
+    assert "2 cases, 1 finished already" in text
+    assert f"case input=0.1: its result is damaged ({npz}: cannot read the result's arrays" in text
+    assert [r["status"] for r in table(out)] == ["ok", "ok"]
+    np.load(npz)  # whole again
+
+
+def test_a_damaged_result_is_a_one_line_error(tmp_path, monkeypatch, capsys):
+    import vitraj.sweep
+    from vitraj.log.results import ResultReadError
+
+    def broken(*a, **k):
+        raise ResultReadError("x/result.npz: cannot read the result's arrays")
+
+    monkeypatch.setattr(vitraj.sweep, "run_sweep", broken)
+    assert main(["sweep", str(sweep_file(tmp_path, TWO)), "--out", str(tmp_path / "o")]) == 2
+    assert capsys.readouterr().err == "vitraj sweep: error: x/result.npz: cannot read the result's arrays\n"
+
+
+@pytest.mark.parametrize("address", ["garbage", "http://x:80", "tcp://host:port"])
+def test_a_bad_scheduler_address_is_refused_before_anything_is_written(tmp_path, address, capsys):
+    out = tmp_path / "o"
+    assert main(["sweep", str(sweep_file(tmp_path, TWO)), "--out", str(out), "--scheduler", address]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"vitraj sweep: error: --scheduler {address!r}: not a Dask "
+                                                   "scheduler address")
+    assert not out.exists()
+
+
+def test_an_interrupted_sweep_says_what_it_keeps(tmp_path, inproc, monkeypatch, capsys):
+    from vitraj.sweep import _Progress
+
+    show = _Progress.show
+
+    def interrupt(self, force=False):
+        show(self, force)
+        if self.done:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(_Progress, "show", interrupt)
+    path = sweep_file(tmp_path, TWO.replace("0.1, 1.0", "0.1, 1.0, 2.0"))
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", inproc]) == 130
+    err = capsys.readouterr().err
+    kept = sum((out / "cases" / c.dirname / "result.json").is_file() for c in load_sweep(path).cases)
+    assert 1 <= kept < 3
+    assert err == (f"vitraj sweep: interrupted; {kept} of 3 cases are finished and kept in {out}; run the same "
+                   "command again to resume\n")
+
+
+def test_ctrl_c_stops_the_local_workers_without_their_tracebacks(tmp_path):
+    """SIGINT to the whole process group (a terminal's Ctrl-C): one line on stderr, the
+    finished cases kept, and the next run resumes."""
+    path = sweep_file(tmp_path, TWO.replace("0.1, 1.0", "0.1, 1.0, 2.0, 4.0"))
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "vitraj.cli", "sweep", str(path), "--out", str(out),
+                             "--workers", "1", "-q"], env=env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    cases = load_sweep(path).cases
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None:
+            if (out / "cases" / cases[0].dirname / "result.json").is_file():
+                break
+            time.sleep(0.05)
+        # the worker process (in the command's process group, not the command) ignores SIGINT
+        group = [p for p in Path("/proc").glob("[0-9]*") if _pgid(p) == proc.pid and int(p.name) != proc.pid]
+        ignored = [int(line.split()[1], 16) & (1 << (signal.SIGINT - 1)) != 0
+                   for p in group for line in _status(p) if line.startswith("SigIgn:")
+                   if "spawn_main" in _cmdline(p)]
+        os.killpg(proc.pid, signal.SIGINT)
+        err = proc.communicate(timeout=60)[1]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    kept = sum((out / "cases" / c.dirname / "result.json").is_file() for c in cases)
+    assert kept < 4, "the sweep finished before it could be interrupted"
+    assert ignored and all(ignored), ignored
+    assert proc.returncode == 130
+    assert err == (f"vitraj sweep: interrupted; {kept} of 4 cases are finished and kept in {out}; run the same "
+                   "command again to resume\n")
+
+
+def _pgid(proc_dir):
+    try:
+        return int((proc_dir / "stat").read_text().rsplit(")", 1)[1].split()[2])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _status(proc_dir):
+    try:
+        return (proc_dir / "status").read_text().splitlines()
+    except OSError:
+        return []
+
+
+def _cmdline(proc_dir):
+    try:
+        return (proc_dir / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def test_running_counts_at_most_the_worker_threads():
+    from vitraj.sweep import _running
+
+    class Future:
+        def __init__(self, key):
+            self.key = key
+
+    class Client:
+        def processing(self):   # the scheduler gives a worker more tasks than it has threads
+            return {"w1": ["a", "b", "other"], "w2": ["c"]}
+
+    pending = [Future(k) for k in "abcd"]
+    assert _running(Client(), pending, {"w1": 1, "w2": 2}) == (2, 2)
+    assert _running(Client(), pending, {"w1": 1}) == (2, 2)

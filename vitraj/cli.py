@@ -469,7 +469,7 @@ def main(argv=None):
         return 2
     from .animation.errors import AnimationFileError
     from .dynamics.vi import ConvergenceError, SingularPoseError
-    from .log.results import OutputError
+    from .log.results import OutputError, ResultReadError
     from .model.model import ModelError
     from .native import UnsafeCacheError
     from .playback.stand import StandFileError
@@ -486,15 +486,15 @@ def main(argv=None):
     try:
         return {"inspect": cmd_inspect, "simulate": cmd_simulate, "optimize": cmd_optimize,
                 "sweep": cmd_sweep}[args.command](args)
-    except (ModelError, AnimationFileError, StandFileError, TomlFileError, UsageError, OutputError,
+    except (ModelError, AnimationFileError, StandFileError, TomlFileError, UsageError, OutputError, ResultReadError,
             SingularPoseError, UnsafeCacheError, FileNotFoundError, *bad_input) as exc:
         print(f"vitraj {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except (ConvergenceError, np.linalg.LinAlgError, *failed) as exc:  # a run that failed numerically
         print(f"vitraj {args.command}: error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"vitraj {args.command}: interrupted; nothing was written", file=sys.stderr)
+    except KeyboardInterrupt as exc:  # a sweep says what it keeps (its message)
+        print(f"vitraj {args.command}: interrupted; {str(exc) or 'nothing was written'}", file=sys.stderr)
         return 130
 
 

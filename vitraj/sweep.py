@@ -14,8 +14,12 @@ cluster (``scheduler`` address). Before the fan-out the kernels of every model a
 generated (or loaded) once, so that workers never race to build them. Each case writes
 its normal result directory (``cases/<key>/``, :class:`vitraj.log.results.Result`); a
 case that raises is recorded (``failed/<key>.json``: the error and its traceback) and
-the others go on. A case whose result is there already (same key) is skipped unless
-``force``: a killed sweep resumes where it stopped. At the end the outcomes are
+the others go on. A case whose result is there already (same key, same vitraj version,
+the outputs the ``[run]`` options ask for, readable, no failure record since) is skipped
+unless ``force``: a killed sweep resumes where it stopped. A case that runs again moves
+its earlier result to ``previous/<key>/`` first (removed when the new one is saved). The
+sweep directory belongs to one sweep file (its marker, :data:`SWEEP_MARKER`, names it)
+and is locked while a sweep runs in it (:data:`SWEEP_LOCK`). At the end the outcomes are
 collected: ``results.parquet`` and ``results.csv`` (one row per case: the axes'
 values, outcome, costs, times, tracking errors, tensions and constraint figures;
 columns in :data:`COLUMNS`), ``summary.png`` and ``recording.rrd`` (every run, under
@@ -52,8 +56,8 @@ from .problem import (
 )
 from .tomlfile import TomlFileError, read_toml
 
-__all__ = ["SweepFileError", "Sweep", "Case", "load_sweep", "run_sweep", "run_case", "outcome_row", "COLUMNS",
-           "SWEEP_MARKER"]
+__all__ = ["SweepFileError", "SweepDirError", "Sweep", "Case", "load_sweep", "run_sweep", "run_case", "outcome_row",
+           "COLUMNS", "SWEEP_MARKER", "SWEEP_LOCK"]
 
 SWEEP_MARKER = "vitraj-sweep.json"
 _TOP = {"version", "name", "description", "base", "problem", "axis", "run"}
@@ -169,6 +173,10 @@ def load_sweep(path) -> Sweep:
     if "version" in data and (isinstance(data["version"], bool) or data["version"] != 1):
         raise c.error("version", f"unsupported version {describe(data['version'])} (expected 1)")
     name = c.string(data, "name", "", default=path.name.split(".")[0])
+    if name in ("", ".", "..") or "/" in name or (os.altsep and os.altsep in name) or os.sep in name \
+            or "\0" in name:
+        raise c.error("name", f"must be a plain directory name (the default --out is out/sweep/NAME), got "
+                              f"{describe(name)}" + ("" if "name" in data else " (from the file name; set name)"))
     description = c.string(data, "description", "", default="")
     here = path.parent
     if "base" in data:
@@ -331,7 +339,13 @@ def run_case(problem: dict, case_dir: str, options: dict, info: dict) -> dict:
     """The task a worker runs: carry out one resolved ``problem`` and save its result
     directory ``case_dir``. Never raises: a failure is returned as
     ``{"status": "failed", "error": ..., "traceback": ...}`` (and written to
-    ``info["failed"]``)."""
+    ``info["failed"]``).
+
+    An earlier result in ``case_dir`` (a case run again: ``--force``, other ``[run]``
+    options, another vitraj version, a damaged result) is first moved to
+    ``info["previous"]``, so that a failed run never leaves it where the new one
+    belongs; it is removed when a new result is saved (also one an earlier failed
+    attempt left there), unless it holds files vitraj did not write."""
     import warnings
 
     from .api import replay_cost, run
@@ -339,6 +353,7 @@ def run_case(problem: dict, case_dir: str, options: dict, info: dict) -> dict:
     t0 = time.perf_counter()
     host = f"{os.uname().nodename}:{os.getpid()}"
     try:
+        previous = _move_aside(Path(case_dir), Path(info["previous"])) if "previous" in info else None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             result = run(Problem.from_dict(problem, source=info.get("label")))
@@ -347,11 +362,13 @@ def run_case(problem: dict, case_dir: str, options: dict, info: dict) -> dict:
                 extra["replay_cost"] = replay_cost(result)["replay_cost"]
         wall = time.perf_counter() - t0
         result.meta["sweep"] = {"case": info.get("label"), "key": info.get("key"), "wall_time_s": wall,
-                                "worker": host, **extra}
+                                "worker": host, "options": _made_with(options, result.meta.get("method")), **extra}
         result.save(case_dir, figures=options.get("figures", False), recording=options.get("recording", True))
         failed = Path(info["failed"])
         if failed.exists():
             failed.unlink()
+        for earlier in {previous, Path(info["previous"]) if "previous" in info else None} - {None}:
+            _remove_result(earlier)  # superseded (also one a failed attempt left there)
         return {"status": "ok", "wall_time_s": wall, "worker": host}
     except Exception as exc:  # noqa: BLE001 - any failure of a case is recorded, not raised
         record = {"status": "failed", "case": info.get("label"), "key": info.get("key"),
@@ -359,6 +376,39 @@ def run_case(problem: dict, case_dir: str, options: dict, info: dict) -> dict:
                   "wall_time_s": time.perf_counter() - t0, "worker": host}
         _write_json(Path(info["failed"]), record)
         return record
+
+
+def _made_with(options: dict, method) -> dict:
+    """The ``[run]`` options that shape a case's outputs (``replay_cost`` only for a
+    discrete result: a continuous one has none)."""
+    return {"figures": bool(options.get("figures", False)), "recording": bool(options.get("recording", True)),
+            "replay_cost": bool(options.get("replay_cost", False)) and method == "discrete"}
+
+
+def _move_aside(case_dir: Path, previous: Path):
+    """Move an earlier result ``case_dir`` to ``previous`` (replacing an older vitraj
+    result there; beside it, under a new name, when that holds anything else). Returns
+    where it went, or None when there was nothing."""
+    if not case_dir.exists():
+        return None
+    previous.parent.mkdir(parents=True, exist_ok=True)
+    if previous.exists() and not _remove_result(previous):
+        previous = previous.with_name(f"{previous.name}-{time.time_ns()}")
+    os.rename(case_dir, previous)
+    return previous
+
+
+def _remove_result(path: Path) -> bool:
+    """Remove ``path`` if it is a directory holding only a vitraj result; whether it is
+    gone."""
+    import shutil
+
+    from .log.results import _is_vitraj_result
+
+    if path.is_symlink() or not path.is_dir() or not _is_vitraj_result(path)[0]:
+        return False
+    shutil.rmtree(path)
+    return True
 
 
 def _write_json(path: Path, data) -> None:
@@ -382,18 +432,96 @@ def _prepare(model_path: str, method: str) -> str:
 # ------------------------------------------------------------------------ the sweep
 class SweepDirError(OSError):
     """A sweep that cannot start: an output directory that holds something a sweep did
-    not write, or a scheduler that cannot be reached."""
+    not write, another sweep's results or a sweep running now, or a scheduler that
+    cannot be reached."""
+
+
+#: the lock file a running sweep holds in its directory (its pid inside)
+SWEEP_LOCK = ".vitraj-sweep.lock"
+
+
+def _out_path(out_dir) -> Path:
+    """The sweep directory as the file system will reach it: absolute, ``..`` and
+    symbolic links resolved (``a/../b`` is ``b``, whether ``a`` exists or not)."""
+    return Path(os.path.realpath(os.path.expanduser(str(out_dir))))
+
+
+def _check_scheduler(address: str) -> None:
+    """A Dask scheduler address that distributed can parse (``tcp://HOST:PORT``, ...),
+    else a SweepDirError naming ``--scheduler``."""
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+    from distributed.comm.registry import get_backend
+
+    try:
+        scheme, loc = parse_address(str(address), strict=False)
+        get_backend(scheme)
+        if scheme in ("tcp", "tls", "ws", "wss"):
+            parse_host_port(loc)
+    except (ValueError, TypeError) as exc:
+        raise SweepDirError(f"--scheduler {address!r}: not a Dask scheduler address ({exc}); "
+                            "expected e.g. tcp://127.0.0.1:8786") from None
 
 
 def _check_out(out: Path, sweep: Sweep) -> None:
+    """Refuse a sweep directory ``out`` (resolved: :func:`_out_path`) that is a file, the
+    current directory or one of its parents, a directory holding anything but a sweep,
+    or another sweep file's directory (its marker names another file)."""
+    cwd = Path.cwd().resolve()
+    if out == cwd or out in cwd.parents or out.parent == out:
+        raise SweepDirError(f"{out}: the sweep directory must not be the current directory or one of its parents")
     if out.exists() and not out.is_dir():
         raise SweepDirError(f"{out}: exists and is not a directory; choose another --out")
-    if out.is_dir() and any(out.iterdir()) and not (out / SWEEP_MARKER).is_file():
-        raise SweepDirError(f"{out}: refusing to write a sweep into a directory that is not one (no {SWEEP_MARKER}); "
-                            "choose another --out or empty it")
-    cwd = Path.cwd().resolve()
-    if out.resolve() == cwd or out.resolve() in cwd.parents:
-        raise SweepDirError(f"{out}: the sweep directory must not be the current directory or one of its parents")
+    if not out.is_dir():
+        return
+    marker = out / SWEEP_MARKER
+    if not marker.is_file():
+        if any(p.name != SWEEP_LOCK for p in out.iterdir()):
+            raise SweepDirError(f"{out}: refusing to write a sweep into a directory that is not one (no "
+                                f"{SWEEP_MARKER}); choose another --out or empty it")
+        return
+    try:
+        other = json.loads(marker.read_text())["sweep"]
+        other = Path(str(other))
+    except (OSError, ValueError, KeyError, TypeError):
+        raise SweepDirError(f"{marker}: unreadable; refusing to write a sweep into {out}: choose another --out") \
+            from None
+    if other.resolve() != sweep.path.resolve():
+        raise SweepDirError(f"{out}: holds the sweep of another file ({other}), not of {sweep.path}; "
+                            "choose another --out (a sweep directory belongs to one sweep file)")
+
+
+class _Lock:
+    """The sweep directory's lock (:data:`SWEEP_LOCK`, an ``flock`` held while the sweep
+    runs, with its pid inside): a second sweep into the same directory is refused while
+    the first runs; the lock of a process that died is free again (the system releases
+    it)."""
+
+    def __init__(self, out: Path):
+        self.path = out / SWEEP_LOCK
+        self.fd = None
+
+    def __enter__(self):
+        import fcntl
+
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            try:
+                holder = os.read(fd, 200).decode(errors="replace").strip() or "?"
+            finally:
+                os.close(fd)
+            raise SweepDirError(f"{self.path.parent}: another sweep is running in it (pid {holder}); wait for it "
+                                "or choose another --out") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()} {os.uname().nodename}\n".encode())
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc):
+        os.close(self.fd)  # releases the lock (the file stays: removing it would race a waiting sweep)
+        self.fd = None
 
 
 def _check_stands(sweep: Sweep) -> None:
@@ -415,17 +543,51 @@ def _check_stands(sweep: Sweep) -> None:
             raise StandFileError(f"{exc} (sweep {sweep.path}, case {case.label})") from None
 
 
-def _finished(case: Case, out: Path) -> bool:
-    """The case's result is there, made from the same problem by this vitraj version (a
-    result of another version is not the current code's, so the case is run again)."""
+def _state(case: Case, out: Path, options: dict, deep=True):
+    """``(finished, why)`` of a case in the sweep directory ``out``. Finished: its
+    ``result.json`` carries the case's key and this vitraj version (a result of another
+    version is not the current code's), the last attempt did not fail (no
+    ``failed/<key>.json``), it was made with every output the ``[run]`` ``options`` ask
+    for, and (``deep``) its result reads. ``why`` says why a result that is there does
+    not count (None when there is none, or it counts)."""
     from . import __version__
+    from .log.results import ResultReadError, read_run
 
-    meta = out / "cases" / case.dirname / "result.json"
+    case_dir = out / "cases" / case.dirname
     try:
-        data = json.loads(meta.read_text())
+        data = json.loads((case_dir / "result.json").read_text())
     except (OSError, ValueError):
-        return False
-    return isinstance(data, dict) and data.get("problem_hash") == case.key and data.get("version") == __version__
+        return False, (f"its result is damaged ({case_dir / 'result.json'} does not read)"
+                       if (case_dir / "result.json").exists() else None)
+    if not (isinstance(data, dict) and data.get("problem_hash") == case.key and data.get("version") == __version__):
+        return False, None
+    if (out / "failed" / f"{case.dirname}.json").is_file():
+        return False, None
+    made = _options_of(data, case_dir)
+    missing = [k for k, v in _made_with(options, data.get("method")).items() if v and not made.get(k)]
+    if missing:
+        return False, f"its result was made without the [run] option(s) {', '.join(missing)}"
+    if deep:
+        try:
+            read_run(case_dir)
+        except (ResultReadError, FileNotFoundError) as exc:
+            return False, f"its result is damaged ({exc})"
+    return True, None
+
+
+def _options_of(meta: dict, case_dir: Path) -> dict:
+    """The ``[run]`` options a saved case was made with (its record, else what it
+    holds: a result saved before the record existed)."""
+    sweep = meta.get("sweep") if isinstance(meta.get("sweep"), dict) else {}
+    if isinstance(sweep.get("options"), dict):
+        return sweep["options"]
+    return {"figures": any(case_dir.glob("fig*.png")), "recording": (case_dir / "recording.rrd").is_file(),
+            "replay_cost": sweep.get("replay_cost") is not None}
+
+
+def _finished(case: Case, out: Path, options: dict) -> bool:
+    """Whether the case's result in ``out`` counts as finished (:func:`_state`)."""
+    return _state(case, out, options)[0]
 
 
 @dataclass
@@ -443,12 +605,12 @@ class SweepOutcome:
 
 
 class _Progress:
-    """The live line: cases done / running / failed, time left."""
+    """The live line: cases done / running / queued / failed, time left."""
 
     def __init__(self, total, skipped, workers, say, live):
         self.total, self.skipped, self.workers = total, skipped, max(1, workers)
         self.say, self.live = say, live
-        self.done = self.failed = self.running = 0
+        self.done = self.failed = self.running = self.queued = 0
         self.t0 = time.perf_counter()
         self.walls = []
         self.last = None
@@ -462,17 +624,18 @@ class _Progress:
         else:
             eta = "time left: after the first case"
         return (f"sweep: {self.done + self.failed}/{todo} finished ({self.done} ok, {self.failed} failed), "
-                f"{self.running} running, {self.skipped} skipped; {elapsed:.0f} s, {eta}")
+                f"{self.running} running, {self.queued} queued, {self.skipped} skipped; {elapsed:.0f} s, {eta}")
 
     def show(self, force=False):
         if self.say is None:
             return
         text = self.line()
+        state = (self.done, self.failed, self.running, self.queued)
         if self.live:
             self.say("\r\x1b[2K" + text, end="")
-        elif force or (self.done, self.failed, self.running) != self.last:
+        elif force or state != self.last:
             self.say(text)
-        self.last = (self.done, self.failed, self.running)
+        self.last = state
 
     def end(self):
         if self.say is not None and self.live:
@@ -487,35 +650,65 @@ def run_sweep(sweep: Sweep, out_dir, *, scheduler=None, workers=None, force=Fals
     ----------
     sweep : Sweep
     out_dir : path
-        The sweep directory (created; a directory that is not a sweep's is refused).
+        The sweep directory (created; resolved first, so ``a/../b`` is ``b``). A
+        directory that is not a sweep's, that holds another sweep file's results, or in
+        which another sweep is running, is refused.
     scheduler : str, optional
         Address of an existing Dask scheduler (``tcp://host:port``); default: an
         embedded ``LocalCluster`` with ``workers`` single-threaded worker processes
         (default one per core).
     force : bool
-        Run finished cases again.
+        Run finished cases again (an earlier result is moved to ``previous/`` while its
+        case runs and removed when the new one is saved).
     say : callable or None
         Progress output (``print``-like: ``say(text, end=...)``).
     live : bool, optional
         Rewrite one progress line in place (default: when stdout is a terminal).
     timeout : float, optional
         Seconds to wait for the scheduler.
-    """
-    from distributed import Client, LocalCluster, wait
 
-    out = Path(out_dir).absolute()
+    Raises
+    ------
+    SweepDirError
+        A bad ``scheduler`` address (before anything is written), a scheduler that
+        cannot be reached, or a refused ``out_dir``.
+    KeyboardInterrupt
+        Interrupted after the sweep directory was made: the message says how many
+        finished cases it keeps (a later run resumes with the rest).
+    """
+    if scheduler:
+        _check_scheduler(scheduler)
+    out = _out_path(out_dir)
     _check_out(out, sweep)
     _check_stands(sweep)
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / SWEEP_MARKER, {"format": "vitraj-sweep", "version": 1, "sweep": str(sweep.path),
-                                     "name": sweep.name})
+    with _Lock(out):
+        _check_out(out, sweep)  # again, now that no other sweep can write the marker
+        _write_json(out / SWEEP_MARKER, {"format": "vitraj-sweep", "version": 1, "sweep": str(sweep.path),
+                                         "name": sweep.name})
+        try:
+            return _run_sweep(sweep, out, scheduler, workers, force, say, live, timeout)
+        except KeyboardInterrupt:
+            kept = sum(_state(c, out, sweep.options, deep=False)[0] for c in sweep.cases)
+            how = "again without --force" if force else "the same command again"
+            raise KeyboardInterrupt(f"{kept} of {len(sweep.cases)} cases are finished and kept in {out}; run "
+                                    f"{how} to resume") from None
+
+
+def _run_sweep(sweep: Sweep, out: Path, scheduler, workers, force, say, live, timeout) -> SweepOutcome:
+    from distributed import Client, LocalCluster, wait
+
     live = sys.stdout.isatty() if live is None else live
     times = {"start": time.time()}
-    todo = [c for c in sweep.cases if force or not _finished(c, out)]
+    states = {c.key: _state(c, out, sweep.options) for c in sweep.cases}
+    todo = [c for c in sweep.cases if force or not states[c.key][0]]
     skipped = len(sweep.cases) - len(todo)
     if say:
         say(f"sweep {sweep.name}: {len(sweep.cases)} cases, {skipped} finished already"
             + (" (rerun: --force)" if skipped and not force else ""))
+        for case in todo:
+            if states[case.key][1]:
+                say(f"  case {case.label}: {states[case.key][1]}; running it again")
     # kernels of every model, once, before the fan-out (workers on this host load them)
     t0 = time.perf_counter()
     prepared = sorted({(c.problem["model"], c.problem["method"]) for c in todo})
@@ -525,7 +718,6 @@ def run_sweep(sweep: Sweep, out_dir, *, scheduler=None, workers=None, force=Fals
     for model_path, method in prepared:
         prepare_kernels(load_model(model_path), method, say=(lambda m: say("  " + m)) if say else None)
     times["kernels_s"] = time.perf_counter() - t0
-
 
     cluster = None
     dashboard = None
@@ -538,8 +730,8 @@ def run_sweep(sweep: Sweep, out_dir, *, scheduler=None, workers=None, force=Fals
     if scheduler:
         try:
             client = Client(scheduler, timeout=timeout or 30)
-        except (OSError, TimeoutError) as exc:
-            raise SweepDirError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise SweepDirError(f"--scheduler {scheduler}: cannot reach the Dask scheduler: {exc}") from None
     else:
         import logging
 
@@ -548,8 +740,11 @@ def run_sweep(sweep: Sweep, out_dir, *, scheduler=None, workers=None, force=Fals
                                silence_logs=logging.ERROR, local_directory=str(scratch))
         client = Client(cluster)
     try:
+        if cluster is not None:  # Ctrl-C stops the client, which stops its workers: they need not see it
+            client.run(_ignore_sigint)
         info = client.scheduler_info()
         nworkers = len(info.get("workers", {}))
+        threads = {addr: w.get("nthreads", 1) for addr, w in info.get("workers", {}).items()}
         if "dashboard" in info.get("services", {}):
             dashboard = client.dashboard_link
         times["cluster_s"] = time.perf_counter() - t0
@@ -564,11 +759,14 @@ def run_sweep(sweep: Sweep, out_dir, *, scheduler=None, workers=None, force=Fals
         for case in todo:
             fut = client.submit(run_case, case.problem.resolved(), str(out / "cases" / case.dirname), sweep.options,
                                 {"label": case.label, "key": case.key,
-                                 "failed": str(out / "failed" / f"{case.dirname}.json")},
+                                 "failed": str(out / "failed" / f"{case.dirname}.json"),
+                                 "previous": str(out / "previous" / case.dirname)},
                                 key=f"vitraj-case-{case.dirname}-{time.time_ns()}", pure=False)
             futures[fut] = case
         pending = set(futures)
+        progress.queued = len(pending)
         progress.show(force=True)
+        reran = []
         while pending:
             try:
                 done, pending = wait(list(pending), timeout=1.0, return_when="FIRST_COMPLETED")
@@ -590,9 +788,13 @@ def run_sweep(sweep: Sweep, out_dir, *, scheduler=None, workers=None, force=Fals
                     if say:
                         progress.end()
                         say(f"  case {case.label} failed: {rec['error'].splitlines()[0][:300]}")
-            progress.running = _running(client, pending)
+                        if (out / "previous" / case.dirname).exists():
+                            reran.append(case)
+            progress.running, progress.queued = _running(client, pending, threads)
             progress.show()
         progress.end()
+        if say and reran:
+            say(f"  the earlier results of the {len(reran)} failed case(s) run again are kept in {out / 'previous'}")
         times["run_s"] = time.perf_counter() - t_run
     finally:
         client.close()
@@ -608,12 +810,30 @@ def run_sweep(sweep: Sweep, out_dir, *, scheduler=None, workers=None, force=Fals
     return SweepOutcome(rows, len(todo), skipped, failed, files, times, dashboard)
 
 
-def _running(client, pending) -> int:
+def _ignore_sigint() -> bool:
+    """Ignore SIGINT in a local worker process (run on each by the client: a terminal's
+    Ctrl-C reaches the whole process group, and the client stops the workers; they
+    printed a KeyboardInterrupt traceback each). Whether it could (the main thread)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return True
+
+
+def _running(client, pending, threads: dict) -> tuple[int, int]:
+    """``(running, queued)`` of the ``pending`` futures: running at most as many on a
+    worker as it has ``threads`` (worker address -> threads), the rest (also those not
+    yet given to a worker) queued."""
     try:
         keys = {f.key for f in pending}
-        return sum(1 for ks in client.processing().values() for k in ks if k in keys)
+        running = sum(min(sum(1 for k in ks if k in keys), threads.get(addr, 1))
+                      for addr, ks in client.processing().items())
     except Exception:  # noqa: BLE001 - progress only
-        return 0
+        return 0, len(pending)
+    return running, len(pending) - running
 
 
 def _prepare_on_hosts(client, info, prepared, say):
@@ -635,7 +855,7 @@ def _prepare_on_hosts(client, info, prepared, say):
 def collect(sweep: Sweep, out: Path, say=None):
     """Build the table, the summary figure and the recording of every run from the
     case directories (also those of earlier, resumed runs). Returns ``(rows, files)``."""
-    from .log.results import read_run
+    from .log.results import ResultReadError, read_run
 
     common = _common_weights(sweep.base)
     rows, runs = [], []
@@ -644,15 +864,25 @@ def collect(sweep: Sweep, out: Path, say=None):
         row.update({k: _scalar(case.params.get(k)) for k in sweep.axis_keys})
         case_dir = out / "cases" / case.dirname
         failed = out / "failed" / f"{case.dirname}.json"
-        if _finished(case, out):
-            arrays, meta = read_run(case_dir)
-            row.update({"status": "ok", "error": None, **outcome_row(arrays, meta, common),
-                        "result": str(case_dir)})
-            runs.append((case, case_dir))
-        elif failed.is_file():
-            rec = json.loads(failed.read_text())
-            row.update({"status": "failed", "error": rec.get("error"), "method": case.problem["method"],
-                        "dt": case.problem["dt"], "wall_time_s": rec.get("wall_time_s"), "result": None})
+        if failed.is_file():  # the last attempt failed (a successful run removes its record)
+            try:
+                rec = json.loads(failed.read_text())
+                error = rec.get("error") if isinstance(rec, dict) else None
+            except (OSError, ValueError):
+                rec, error = {}, f"{failed}: unreadable failure record"
+            row.update({"status": "failed", "error": error, "method": case.problem["method"],
+                        "dt": case.problem["dt"], "wall_time_s": rec.get("wall_time_s") if isinstance(rec, dict)
+                        else None, "result": None})
+        elif _state(case, out, sweep.options, deep=False)[0]:
+            try:
+                arrays, meta = read_run(case_dir)
+            except (ResultReadError, FileNotFoundError) as exc:  # damaged since it was checked
+                row.update({"status": "failed", "error": f"damaged result: {exc}", "method": case.problem["method"],
+                            "dt": case.problem["dt"], "result": None})
+            else:
+                row.update({"status": "ok", "error": None, **outcome_row(arrays, meta, common),
+                            "result": str(case_dir)})
+                runs.append((case, case_dir))
         else:
             row.update({"status": "pending", "error": None, "method": case.problem["method"],
                         "dt": case.problem["dt"], "result": None})
