@@ -293,3 +293,22 @@ def test_a_problem_file_naming_a_missing_file_is_named_with_its_key(tmp_path, ca
     assert code == 2
     _assert_one_line(err, "a.problem.toml", f"{key}:", str(tmp_path / line.split('"')[1]), "not found")
     assert not (tmp_path / "out").exists()
+
+
+def test_vitraj_warnings_are_one_line(capsys, monkeypatch):
+    """A warning of vitraj's own (e.g. a RetargetWarning) is one 'warning: ...' line on
+    stderr, as the console's other warnings are, not Python's file:line and source line."""
+    import warnings
+
+    import vitraj.cli as cli
+    from vitraj.animation.errors import RetargetWarning
+
+    def warns(args):
+        warnings.warn("clip.bvh: retargeted neck_yaw jumps by 3.06 rad", RetargetWarning, stacklevel=2)
+        return 0
+
+    monkeypatch.setattr(cli, "cmd_inspect", warns)
+    code = main(["inspect", str(MODELS / "marionette_arm.toml")])
+    err = capsys.readouterr().err
+    assert code == 0
+    assert err == "warning: clip.bvh: retargeted neck_yaw jumps by 3.06 rad\n"

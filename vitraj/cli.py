@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -109,9 +110,10 @@ def _kernels_ready(args, m, levels):
 
 
 def _say_strings(args, summary):
+    from .dynamics.strings import describe_tension
+
     for name, st in summary.items():
-        push = f"; it pushes for {st['pushing_s']:.2f} s (a real string would go slack)" if st["pushing_s"] else ""
-        _say(args, f"string {name}: tension {st['min_tension_N']:.3g} to {st['max_tension_N']:.3g} N{push}")
+        _say(args, describe_tension(name, st))
 
 
 def cmd_simulate(args):
@@ -468,6 +470,15 @@ def build_parser():
     return p
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    """vitraj's own warnings (e.g. RetargetWarning) as one ``warning: ...`` line on stderr,
+    as the console's other warnings are; others as Python prints them."""
+    if category.__module__.startswith("vitraj."):
+        print(f"warning: {message}", file=sys.stderr if file is None else file)
+    else:
+        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "play":
@@ -497,8 +508,10 @@ def main(argv=None):
 
         bad_input, failed = (ProblemFileError, SweepDirError, InfeasibleStartError), (NoHeldStartError,)
     try:
-        return {"inspect": cmd_inspect, "simulate": cmd_simulate, "optimize": cmd_optimize,
-                "sweep": cmd_sweep}[args.command](args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning
+            return {"inspect": cmd_inspect, "simulate": cmd_simulate, "optimize": cmd_optimize,
+                    "sweep": cmd_sweep}[args.command](args)
     except (ModelError, AnimationFileError, StandFileError, TomlFileError, UsageError, OutputError, ResultReadError,
             SingularPoseError, UnsafeCacheError, FileNotFoundError, *bad_input) as exc:
         print(f"vitraj {args.command}: error: {exc}", file=sys.stderr)
