@@ -1,6 +1,7 @@
 """`vitraj play` command line (play_main), end to end on the simulated stand."""
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -110,3 +111,24 @@ def test_module_entry_point_help():
     assert p.returncode == 0
     for opt in ("--stand", "--port", "--simulate", "--closed-loop", "--dry-run", "--out", "--quiet"):
         assert opt in p.stdout
+
+
+def test_a_closed_stdout_does_not_stop_the_playback(tmp_path):
+    """`vitraj play ... | head`: once the reader has gone, the progress lines are dropped
+    and the playback goes on to its end (it failed with 'internal error: BrokenPipeError'
+    on the third line, before the stand was even opened)."""
+    res = write_synthetic_result(tmp_path / "result.npz", duration=1.0, dt=0.02,
+                                 shapes={"x1": (0.0, 0.05, 1), "x2": (0.0, -0.05, 1)})
+    out = tmp_path / "run"
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "vitraj.cli", "play", str(res), "--stand", str(BENCH),
+                               "--simulate", "--out", str(out), "--no-rerun", "--no-plot", "--max-misses", "50"],
+                              stdout=write, stderr=subprocess.PIPE, text=True, cwd=ROOT, timeout=120)
+    finally:
+        os.close(write)
+    assert proc.returncode == 0, proc.stderr
+    assert "BrokenPipe" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["safe"]

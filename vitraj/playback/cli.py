@@ -99,7 +99,7 @@ def build_parser(prog: str = "vitraj play") -> argparse.ArgumentParser:
                     help="preflight and rehearse on the simulated stand; never open --port "
                          "(which it does not need)")
     ap.add_argument("--out", help="output directory (default out/playback/<timestamp>)")
-    ap.add_argument("--quiet", action="store_true", help="print only errors")
+    ap.add_argument("-q", "--quiet", action="store_true", help="print only errors")
     ap.add_argument("--rate", type=_rate, help="command rate, Hz (default: the stand's)")
     ap.add_argument("--no-rerun", action="store_true", help="do not write playback.rrd")
     ap.add_argument("--no-plot", action="store_true", help="do not write playback.png")
@@ -111,6 +111,41 @@ def build_parser(prog: str = "vitraj play") -> argparse.ArgumentParser:
     return ap
 
 
+class _StdoutOrNothing:
+    """``sys.stdout`` until the reader closes the pipe (``vitraj play ... | head``); then
+    nothing: the playback goes on to its end (or its own abort) instead of failing on a
+    progress line, and stdout is pointed at the null device so that the interpreter's
+    last flush does not fail either."""
+
+    def __init__(self, stream):
+        self._stream, self._closed = stream, False
+
+    def write(self, text):
+        if not self._closed:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._close()
+        return len(text)
+
+    def flush(self):
+        if not self._closed:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._close()
+
+    def _close(self):
+        self._closed = True
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+        except (OSError, ValueError, AttributeError):  # not a real file (e.g. captured in tests)
+            pass
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def play_main(argv: list[str] | None = None) -> int:
     """Run the ``play`` subcommand; return the exit code.
 
@@ -119,6 +154,7 @@ def play_main(argv: list[str] | None = None) -> int:
     argv : list of str, optional
         Arguments after ``play`` (default ``sys.argv[1:]``).
     """
+    stdout, sys.stdout = sys.stdout, _StdoutOrNothing(sys.stdout)
     try:
         return _play_main(sys.argv[1:] if argv is None else list(argv))
     except UsageError as e:
@@ -130,6 +166,8 @@ def play_main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - one line, never a traceback
         print(f"vitraj play: internal error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
+    finally:
+        sys.stdout = stdout
 
 
 def _output_dir(given: str | None) -> Path:
