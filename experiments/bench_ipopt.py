@@ -379,8 +379,9 @@ def waving_arm_constrained():
     model = load_model(models / "marionette_arm.toml")
     desired = desired_trajectory(read_animation(models / "waving_arm.anim.toml"),
                                  load_mapping(models / "waving_arm.map.toml"), model, 0.01)
-    system, cost, eta0, _ = tracking_problem(model, desired, 0.01, min_tension=MIN_TENSION)
-    constraints = tracking_constraints(system, load_stand(models / "stand_marionette_arm.toml"), MIN_TENSION)
+    stand = load_stand(models / "stand_marionette_arm.toml")
+    system, cost, eta0, _ = tracking_problem(model, desired, 0.01, min_tension=MIN_TENSION, stand=stand)
+    constraints = tracking_constraints(system, stand, MIN_TENSION)
     return tracking_optimizer(system, cost, constraints), eta0, "newton", {}
 
 

@@ -117,7 +117,7 @@ def test_a_start_that_violates_a_row_slightly_stays_near_its_optimum():
     stand = load_stand(models_dir() / "stand_marionette_arm.toml")
     desired = desired_trajectory(read_animation(models_dir() / "waving_arm.anim.toml"),
                                  load_mapping(models_dir() / "waving_arm.map.toml"), model, 0.01)
-    system, cost, eta0, _ = tracking_problem(model, desired, 0.01, min_tension=0.5, stand=stand)
+    system, cost, eta0, _ = tracking_problem(model, desired, 0.01, min_tension=0.5, stand=stand, initial="desired")
     opt = tracking_optimizer(system, cost, tracking_constraints(system, stand, 0.5)).solve(eta0, schedule="newton")
     floor = TensionLimit(system, 0.5).tensions(opt.trajectory)[1:].min() + 0.05
     raised = tracking_optimizer(system, cost, tracking_constraints(system, stand, floor))
@@ -132,8 +132,8 @@ def test_a_start_that_violates_a_row_slightly_stays_near_its_optimum():
 
 
 def test_an_infeasible_held_start_becomes_feasible():
-    """The bundled wave at a 2 N floor: no string pulling 4 N holds its first pose, so the
-    held start violates the floor. The feasibility phase, its barrier at ten times the
+    """The bundled wave at a 2 N floor from its desired first pose at rest: no string
+    pulling 4 N holds that pose, so the start violates the floor. The feasibility phase, its barrier at ten times the
     initial eps (docs/constraints.md §4), makes it feasible within 80 iterations (after
     74); with the barrier at the initial eps itself the string was still 0.64 N short of
     its floor after 100 (a review found it; before eq. 2.4 it took 15)."""
@@ -147,7 +147,7 @@ def test_an_infeasible_held_start_becomes_feasible():
     stand = load_stand(models_dir() / "stand_marionette_arm.toml")
     desired = desired_trajectory(read_animation(models_dir() / "waving_arm.anim.toml"),
                                  load_mapping(models_dir() / "waving_arm.map.toml"), model, 0.01)
-    system, cost, eta0, _ = tracking_problem(model, desired, 0.01, min_tension=2.0, stand=stand)
+    system, cost, eta0, _ = tracking_problem(model, desired, 0.01, min_tension=2.0, stand=stand, initial="desired")
     problem = tracking_optimizer(system, cost, tracking_constraints(system, stand, 2.0))
     assert problem.barrier.min_scaled(eta0) < 0  # the start violates the floor
     with pytest.warns(OptimizationWarning):  # it stops at the limit, before the optimum
@@ -313,3 +313,37 @@ def test_semidefinite_models_fall_back_to_the_joseph_form():
     zero = (np.zeros_like(Q), None, np.zeros_like(R))
     with pytest.raises(NotPositiveDefiniteError):
         DiscreteProblem._riccati_psd(holder, A, B, Q, R, P_N, a=a, b=b, r_N=r_N, curvature=zero)
+
+
+def test_the_quasi_static_start_is_taken_only_when_it_keeps_every_row_and_tracks_better():
+    """The bundled wave within the stand at the 0.5 N floor: the quasi-static string
+    inputs, scaled into the stand, keep every row strictly and track far better than the
+    desired first pose at rest (2,232 against 57,706), so the run starts there and reaches
+    the same optimum (docs/constraints.md §4, "The quasi-static start"); at a 1.5 N floor
+    they leave the floor, and the start stays at the desired first pose."""
+    from vitraj.animation import load_mapping, read_animation
+    from vitraj.animation.mapping import desired_trajectory
+    from vitraj.model.files import load_model, models_dir
+    from vitraj.optimize.barrier import Barrier
+    from vitraj.pipeline import run_tracking, tracking_constraints, tracking_problem
+    from vitraj.playback.stand import load_stand
+
+    model = load_model(models_dir() / "marionette_arm.toml")
+    stand = load_stand(models_dir() / "stand_marionette_arm.toml")
+    desired = desired_trajectory(read_animation(models_dir() / "waving_arm.anim.toml"),
+                                 load_mapping(models_dir() / "waving_arm.map.toml"), model, 0.01)
+    info = {}
+    system, cost, eta0, _ = tracking_problem(model, desired, 0.01, min_tension=0.5, stand=stand, start_info=info)
+    assert info["start"] == "quasi-static"
+    assert info["candidates"]["quasi-static"] == pytest.approx(cost.value(eta0.X, eta0.U))
+    assert info["candidates"]["quasi-static"] < 0.1 * info["candidates"]["desired"]
+    assert Barrier(tracking_constraints(system, stand, 0.5), 0.01).min_scaled(eta0) > 0
+    quasi = run_tracking(model, desired, 0.01, stand=stand, min_tension=0.5)
+    rest = run_tracking(model, desired, 0.01, stand=stand, min_tension=0.5, initial="desired")
+    assert quasi.start["start"] == "quasi-static" and rest.start["start"] == "desired"
+    assert quasi.result.converged and rest.result.converged
+    assert quasi.problem.tracking_cost(quasi.result.trajectory) == pytest.approx(
+        rest.problem.tracking_cost(rest.result.trajectory), rel=1e-6)
+    info = {}
+    tracking_problem(model, desired, 0.01, min_tension=1.5, stand=stand, start_info=info)
+    assert info["start"] == "desired" and info["candidates"]["quasi-static"] < info["candidates"]["desired"]

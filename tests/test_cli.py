@@ -105,7 +105,7 @@ def test_a_run_that_does_not_converge_says_so(tmp_path, capsys):
     an optimum: a warning says so even with --quiet, and the limits it sits at are not
     called what the marionette can do."""
     out = tmp_path / "short"
-    assert main(["optimize", "--max-iter", "20", "--out", str(out), "--no-figures"]) == 0
+    assert main(["optimize", "--max-iter", "10", "--out", str(out), "--no-figures"]) == 0
     captured = capsys.readouterr()
     meta = json.loads((out / "result.json").read_text())
     assert not meta["converged"] and meta["constraints"]["feasible"]
@@ -113,7 +113,7 @@ def test_a_run_that_does_not_converge_says_so(tmp_path, capsys):
     assert len(warning) == 1 and "--max-iter raises the limit" in warning[0]
     limits = [line for line in captured.out.splitlines() if line.startswith("at its limit:")]
     assert limits and all("not necessarily the best" in line and "can do, not what" not in line for line in limits)
-    assert main(["optimize", "--max-iter", "20", "--out", str(out), "--no-figures", "-q"]) == 0
+    assert main(["optimize", "--max-iter", "10", "--out", str(out), "--no-figures", "-q"]) == 0
     captured = capsys.readouterr()
     assert captured.out == "" and "did not converge" in captured.err
 

@@ -219,3 +219,26 @@ def test_walk_first_pose_leaves_the_saddle_for_a_stable_balance(puppet):
 
     assert deviation(held.q) < 1e-3
     assert deviation(saddle.q) > 0.1
+
+
+def test_quasi_static_inputs_hold_the_desired_poses_at_their_knots(arm):
+    """Every 0.2 s the path is the placement that holds the desired pose at rest (the
+    closed-form torque balance of the arm: the origin where the hand force's line meets
+    the bar, the length to the hand), from the given start at step 0."""
+    from vitraj.dynamics.holding import quasi_static_inputs
+
+    desired = desired_trajectory(read_animation(MODELS / "waving_arm.anim.toml"),
+                                 load_mapping(MODELS / "waving_arm.map.toml"), arm, 0.01)
+    start = np.array([0.5, 2.5])
+    path = quasi_static_inputs(arm, desired, 0.01, start, spacing=0.2, margin=0.1)
+    assert path.shape == (len(desired.q), 2)
+    np.testing.assert_array_equal(path[0], start)
+    checked = 0
+    for k in range(20, len(desired.q), 20):
+        F, origin = _string_holding_the_arm(*desired.q[k, :2])
+        if F[1] <= 0.1:  # a pose only a pushing (or slack) string holds: not a closed-form hold
+            continue
+        assert path[k, 0] == pytest.approx(origin[0], abs=1e-7), k
+        assert path[k, 1] == pytest.approx(np.linalg.norm(origin - _hand(desired.q[k, :2])), abs=1e-7), k
+        checked += 1
+    assert checked > 20

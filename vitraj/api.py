@@ -567,6 +567,13 @@ def _execute(model, desired, settings, *, observers=(), say=None, model_path=Non
                                            baumgarte=tuple(c["baumgarte"]), observers=observers, stand=stand,
                                            min_tension=min_tension, joint_limits=cons["joint_limits"], **loop,
                                            **settings["barrier"])
+    start = getattr(run_, "start", None) or {}
+    if say and start.get("start") == "quasi-static":
+        names = {"desired": "the desired first pose", "held": "the held pose", "given": "the given pose"}
+        other = ", ".join(f"{v:.6g} from {names.get(k, k)}" for k, v in start["candidates"].items()
+                          if k != "quasi-static")
+        say("initial trajectory: the quasi-static string inputs, tracking cost "
+            f"{start['candidates']['quasi-static']:.6g} ({other} at rest; result.json: initial)")
     extra = {"hold": held.summary() if held is not None else None}
     result = Result.from_run(run_, method=method, stand=stand, stand_path=stand_path, min_tension=min_tension,
                              model_path=model_path or _model_file(model), extra_meta=extra)

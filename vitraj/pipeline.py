@@ -21,6 +21,7 @@ from .model.elements import DistanceConstraint
 from .optimize.constraints import (
     DEFAULT_MIN_TENSION,
     TensionLimit,
+    axis_limits,
     configuration_limits,
     reach_limits,
     stand_limits,
@@ -248,8 +249,10 @@ class TrackingRun:
     """What :func:`run_tracking` made: the model, its discrete system (or, for the
     continuous method, its problem), the desired trajectory, the tracking cost, the
     initial trajectory, the :class:`~vitraj.optimize.pronto.OptimizationResult`, the
-    weights as a dict, and the optimizer problem (its ``barrier`` holds the
-    constraints)."""
+    weights as a dict, the optimizer problem (its ``barrier`` holds the constraints)
+    and, for the discrete method, which start :func:`tracking_problem` took
+    (``start``: ``"start"`` one of "desired", "given", "held", "quasi-static", and the
+    tracking costs of the ``"candidates"`` it compared)."""
 
     model: object
     system: DiscreteSystem
@@ -259,6 +262,7 @@ class TrackingRun:
     result: object
     weights: dict
     problem: object = None
+    start: dict = None
 
 
 def tracking_cost(system, desired, weights=None, smooth_free=True) -> TrackingCost:
@@ -304,9 +308,54 @@ _PER_STEP = {"momentum_weight": "dynamic_rate", "kinematic_velocity_weight": "ki
 #: desired poses tried as held starts by :func:`tracking_problem` (``initial="auto"``)
 HELD_CANDIDATES = 9
 
+#: seconds between the held poses of the quasi-static start (:func:`quasi_static_start`)
+QUASI_STATIC_SPACING = 0.2
+
+
+def quasi_static_start(system, desired, X0, stand=None, margin=0.1):
+    """The initial trajectory of the quasi-static string inputs: the inputs that hold the
+    desired poses at rest (:func:`vitraj.dynamics.holding.quasi_static_inputs`, every
+    :data:`QUASI_STATIC_SPACING` s), played open loop from the state ``X0`` (force
+    inputs 0). With a ``stand`` each axis's path is scaled about its start, by the largest
+    factor up to 1 that keeps it within the axis's position, speed and acceleration limits
+    as the optimizer keeps them (times 0.97), so that the stand's rows hold: the path's
+    shape with less travel. Returns the :class:`~vitraj.dynamics.discrete.DiscreteTrajectory`,
+    or None when the open-loop simulation fails (a fast motion's inputs played at rest)."""
+    from .dynamics.holding import quasi_static_inputs
+
+    model, dt = system.model, system.dt
+    start = np.asarray(X0, dtype=float)[list(system.K)]
+    path = quasi_static_inputs(model, desired, dt, start, spacing=QUASI_STATIC_SPACING, margin=margin)
+    if stand is not None:
+        names = [model.config_names[i] for i in system.K]
+        for ax in stand.axes:
+            if ax.drives not in names:
+                continue
+            j = names.index(ax.drives)
+            low, high, v_max, a_max = axis_limits(ax)
+            d = path[:, j] - start[j]
+            v = np.diff(path[:, j]) / dt
+            a = np.diff(np.r_[0.0, v]) / dt               # from rest
+            room = [1.0]
+            if d.max() > 0:
+                room.append((high - start[j]) / d.max())
+            if d.min() < 0:
+                room.append((low - start[j]) / d.min())
+            if np.abs(v).max() > 0:
+                room.append(v_max / np.abs(v).max())
+            if np.abs(a).max() > 0:
+                room.append(a_max / np.abs(a).max())
+            path[:, j] = start[j] + 0.97 * max(0.0, min(room)) * d
+    U = np.zeros((len(path) - 1, system.nU))
+    U[:, system.nu:] = path[1:]
+    try:
+        return system.simulate(X0, U)
+    except (ConvergenceError, SingularPoseError, np.linalg.LinAlgError):
+        return None
+
 
 def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=None, q0=None, initial="auto",
-                     stand=None, **per_step):
+                     stand=None, start_info=None, **per_step):
     """Discrete system, tracking cost and initial trajectory for a desired trajectory.
 
     The cost (:mod:`vitraj.optimize.cost`, ½ convention) is the quadrature
@@ -344,7 +393,13 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
     the desired one; measured there). Among the candidates, those within
     ``stand``'s limits (a :class:`vitraj.playback.stand.Stand`, or None) and the
     model's joint limits come first (the initial state is fixed: a start outside them
-    cannot become feasible).
+    cannot become feasible). Then, still with ``initial="auto"`` and a ``min_tension``,
+    the quasi-static start (:func:`quasi_static_start` from the chosen start's state,
+    within ``stand``) replaces it when it ranks first: every constraint row strictly
+    kept before any not, then the lower tracking cost (docs/constraints.md §4, "The
+    quasi-static start"). ``start_info`` (a dict, optional) gets ``"start"`` (which:
+    "desired", "given", "held" or "quasi-static") and ``"candidates"`` (the tracking
+    costs compared).
 
     ``per_step``: the keyword weights of before (``momentum_weight``,
     ``kinematic_velocity_weight``, ``input_weight``, ``kinematic_acceleration_weight``,
@@ -370,6 +425,8 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
     qd = desired.q
     cost = tracking_cost(system, desired, weights)
     given = q0 is not None
+    start_info = {} if start_info is None else start_info
+    origin = "given" if given else "desired"
     q0 = consistent_pose(model, qd[0] if q0 is None else q0)
     check_pose(model, q0, "the initial pose")
     eta0 = initial_trajectory(system, q0, len(qd) - 1)
@@ -400,6 +457,24 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
                     best = (key, eta)
             if best is not None:
                 eta0 = best[1]
+                origin = "held"
+    if min_tension is not None and string_rows(model) and not given and initial == "auto" and len(system.K):
+        # the quasi-static inputs as another candidate: taken when it keeps every row
+        # strictly and tracks better (docs/constraints.md §4, "The quasi-static start")
+        from .optimize.barrier import Barrier
+
+        rows = Barrier(tracking_constraints(system, stand, min_tension, True), dt)
+        candidate = quasi_static_start(system, desired, eta0.X[0], stand, margin=2 * min_tension)
+
+        def rank(eta):  # a start that keeps every row first, then the lower tracking cost
+            return (not rows.min_scaled(eta) > 0, cost.value(eta.X, eta.U))
+
+        if candidate is not None:
+            start_info["candidates"] = {"quasi-static": float(cost.value(candidate.X, candidate.U)),
+                                        origin: float(cost.value(eta0.X, eta0.U))}
+            if rank(candidate) < rank(eta0):
+                eta0, origin = candidate, "quasi-static"
+    start_info["start"] = origin
     return system, cost, eta0, weights.resolved(model, desired)
 
 
@@ -446,8 +521,9 @@ def run_tracking(model, desired, dt, schedule=None, max_iter=100, observers=(), 
     then Newton); with constraints Newton from the start (steepest descent in the
     identity metric makes tiny steps against a barrier). ``options`` go to
     :meth:`DiscreteProblem.solve` (e.g. the barrier's ``epsilon``). Returns TrackingRun."""
+    start = {}
     system, cost, eta0, resolved = tracking_problem(model, desired, dt, weights, tol=tol, min_tension=min_tension,
-                                                    q0=q0, initial=initial, stand=stand)
+                                                    q0=q0, initial=initial, stand=stand, start_info=start)
     nq, nd = system.nq, system.nd
     check_start(model, stand, eta0.X[0, :nq], eta0.X[0, nq + nd:], dt, joint_limits)
     constraints = tracking_constraints(system, stand, min_tension, joint_limits)
@@ -458,7 +534,7 @@ def run_tracking(model, desired, dt, schedule=None, max_iter=100, observers=(), 
         options = {k: v for k, v in options.items() if k not in _BARRIER_OPTIONS}
     sched = schedule if isinstance(schedule, str) else list(schedule)
     result = problem.solve(eta0, schedule=sched, max_iter=max_iter, observers=observers, **options)
-    return TrackingRun(model, system, desired, cost, eta0, result, resolved, problem)
+    return TrackingRun(model, system, desired, cost, eta0, result, resolved, problem, start)
 
 
 #: options of :func:`vitraj.optimize.barrier.solve_with_barrier` beyond the loop's

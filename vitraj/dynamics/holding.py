@@ -42,7 +42,7 @@ from .kinematics import PointKinematics
 from .strings import string_rows, world_points
 from .vi import ConvergenceError, static_equilibrium
 
-__all__ = ["HeldPose", "Unheld", "StringGeometry", "hold_pose", "hold_start", "string_geometry"]
+__all__ = ["HeldPose", "Unheld", "StringGeometry", "hold_pose", "hold_start", "quasi_static_inputs", "string_geometry"]
 
 
 @dataclass(frozen=True)
@@ -772,3 +772,50 @@ def hold_start(model, desired, *, margin: float = 0.1, placement_weight: float =
                 if ddq is not None:
                     ddq[:, oc] = spline(desired.t, 2)
     return held, replace(desired, q=q, dq=dq, ddq=ddq)
+
+
+def quasi_static_inputs(model, desired, dt, start, *, spacing: float = 0.2, margin: float = 0.1):
+    """The string inputs that would hold the desired motion at rest: a quasi-static path.
+
+    Every ``spacing`` seconds along ``desired`` (and at its end) the strings are placed
+    to hold the desired pose as it is (:func:`hold_pose` with ``fix_pose``, each string
+    pulling at least ``margin`` [N] where that holds it); the kinematic configurations
+    of those placements, with ``start`` (the initial state's) at the first step, are
+    joined by the clamped cubic spline (zero string velocity at both ends) and sampled
+    on the steps. The inputs of a slow motion are then those of its poses; a fast one
+    swings away from them, so the path is a start for an optimization, not a solution
+    (docs/constraints.md §4, "The quasi-static start").
+
+    Parameters
+    ----------
+    model : Model
+    desired : DesiredTrajectory
+        ``q`` (N+1, nq) on the step ``dt``; ``weights`` weigh the poses' configurations.
+    dt : float
+        Time step [s].
+    start : array_like, shape (nk,)
+        The kinematic configurations at step 0 (the initial state's).
+    spacing : float
+        Seconds between held poses.
+    margin : float
+        Smallest tension asked of each placement [N].
+
+    Returns
+    -------
+    ndarray, shape (N+1, nk)
+        The kinematic configurations (``model.kinematic_indices`` order) at every step;
+        the string inputs are rows 1..N (``rho_k = q^K_{k+1}``).
+    """
+    from scipy.interpolate import CubicSpline
+
+    N = len(desired.q) - 1
+    K = list(model.kinematic_indices)
+    every = max(1, int(round(spacing / dt)))
+    steps = list(range(0, N + 1, every)) + ([N] if N % every else [])
+    knots = [np.asarray(start, dtype=float)]
+    for k in steps[1:]:
+        held = hold_pose(model, desired.q[k], weights=desired.weights, margin=margin, fix_pose=True)
+        knots.append(np.asarray(held.q, dtype=float)[K])
+    if len(steps) < 2:
+        return np.tile(knots[0], (N + 1, 1))
+    return CubicSpline(np.asarray(steps) * dt, np.array(knots), bc_type="clamped")(np.arange(N + 1) * dt)

@@ -97,7 +97,10 @@ META = {
     "converged": "bool", "message": "why the optimizer stopped",
     "final_cost": "tracking cost of the result (without the barrier)",
     "final_objective": "the optimizer's cost (tracking + barrier)", "barrier_cost": "their difference",
-    "initial_cost": "tracking cost of the initial trajectory", "optimizer_time_s": "optimizer wall time [s]",
+    "initial_cost": "tracking cost of the initial trajectory",
+    "initial": "which start the run took (start: desired, given, held or quasi-static) and the tracking costs "
+               "of the candidates compared (candidates)",
+    "optimizer_time_s": "optimizer wall time [s]",
     "strings": "per string: min_tension_N, max_tension_N, pushing_s",
     "stand": "the stand file the inputs are kept within, or null",
     "constraints": "what was imposed, feasible, worst_violation, barrier stages, active intervals",
@@ -478,6 +481,7 @@ class Result:
                 "final_cost": final_cost, "final_objective": res.cost, "barrier_cost": res.cost - final_cost,
                 "initial_cost": float(run.cost.value(run.eta0.X, run.eta0.U) if method == "discrete"
                                       else run.system.tracking_cost(run.eta0)),
+                "initial": getattr(run, "start", None) or None,
                 "optimizer_time_s": res.total_time, "strings": strings,
                 "stand": str(stand_path) if stand is not None and stand_path is not None else None,
                 "constraints": constraints_meta(run, min_tension, stand),
