@@ -57,8 +57,12 @@ def test_a_missing_clip_or_a_directory_is_one_line(tmp_path, capsys, command):
             "models/louise_marionette3d.retarget.toml", "--out", str(tmp_path / "out"), "-q"]
         assert main(argv) == 2
         err = capsys.readouterr().err
-        assert err == f"vitraj {command}: error: {path}: {reason}" + (", not a BVH file\n" if "dir" in reason
+        if command == "inspect":  # the reader's own words
+            assert err == f"vitraj inspect: error: {path}: {reason}" + (", not a BVH file\n" if "dir" in reason
                                                                          else "\n"), err
+        else:  # checked with the run's other files first, naming the flag that gave it
+            assert err == f"vitraj optimize: error: --animation: {path}: {reason}" + (
+                ", not a file\n" if "dir" in reason else "\n"), err
     assert not (tmp_path / "out").exists()
 
 
