@@ -11,7 +11,8 @@ convention, with its kinematic-acceleration cross terms) and its initial traject
 * ``waving_arm_default`` (bench_opt.py's case): without constraints, the seed paper's
   schedule (steepest descent for 4 iterations, then Newton).
 * ``waving_arm_constrained``: the problem ``vitraj optimize`` solves by default, built as
-  :func:`vitraj.pipeline.run_tracking` builds it (``tracking_problem(..., min_tension=DEFAULT_MIN_TENSION)``,
+  :func:`vitraj.pipeline.run_tracking` builds it (``tracking_problem(..., min_tension=DEFAULT_MIN_TENSION,
+  stand=bundled stand)``, whose start is the quasi-static one,
   ``tracking_constraints(system, bundled stand, DEFAULT_MIN_TENSION)``, ``tracking_optimizer``): every
   string's tension ``T_k >= 0.5 N`` on steps 1..N-1, the string inputs within the
   bundled stand (``models/stand_marionette_arm.toml`` at 95 %: position, velocity and
