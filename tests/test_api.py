@@ -45,9 +45,9 @@ def test_readme_example_runs(tmp_path, monkeypatch, capsys):
     for key, value in result.arrays.items():
         np.testing.assert_array_equal(again.arrays[key], value, err_msg=key)
     assert again.meta["final_cost"] == result.cost and again.problem is None  # not made from a problem file
-    # the default problem file: the README's default run (18 iterations from the quasi-static
+    # the default problem file: the README's default run (17 iterations from the quasi-static
     # start, cost 170.5)
-    assert default.converged and default.meta["iterations"] == 18
+    assert default.converged and default.meta["iterations"] == 17
     assert default.meta["initial"]["start"] == "quasi-static"
     assert default.cost == pytest.approx(170.48, abs=0.01)
     # and its string pulls at every instant of the motion the stand plays: on the replay on

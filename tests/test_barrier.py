@@ -131,11 +131,11 @@ def test_a_start_that_violates_a_row_slightly_stays_near_its_optimum():
     assert restart.iterations < direct.iterations, (restart.iterations, direct.iterations)
 
 
-def test_an_infeasible_held_start_becomes_feasible():
+def test_an_infeasible_start_becomes_feasible():
     """The bundled wave at a 2 N floor from its desired first pose at rest: no string
     pulling 4 N holds that pose, so the start violates the floor. The feasibility phase, its barrier at ten times the
     initial eps (docs/constraints.md §4), makes it feasible within 80 iterations (after
-    74); with the barrier at the initial eps itself the string was still 0.64 N short of
+    71); with the barrier at the initial eps itself the string was still 0.64 N short of
     its floor after 100 (a review found it; before eq. 2.4 it took 15)."""
     from vitraj.animation import load_mapping, read_animation
     from vitraj.animation.mapping import desired_trajectory
@@ -318,7 +318,7 @@ def test_semidefinite_models_fall_back_to_the_joseph_form():
 def test_the_quasi_static_start_is_taken_only_when_it_keeps_every_row_and_tracks_better():
     """The bundled wave within the stand at the 0.5 N floor: the quasi-static string
     inputs, scaled into the stand, keep every row strictly and track far better than the
-    desired first pose at rest (2,232 against 57,706), so the run starts there and reaches
+    desired first pose at rest (2,671 against 57,706), so the run starts there and reaches
     the same optimum (docs/constraints.md §4, "The quasi-static start"); at a 1.5 N floor
     they leave the floor, and the start stays at the desired first pose."""
     from vitraj.animation import load_mapping, read_animation
@@ -347,3 +347,24 @@ def test_the_quasi_static_start_is_taken_only_when_it_keeps_every_row_and_tracks
     info = {}
     tracking_problem(model, desired, 0.01, min_tension=1.5, stand=stand, start_info=info)
     assert info["start"] == "desired" and info["candidates"]["quasi-static"] < info["candidates"]["desired"]
+
+
+def test_a_model_whose_distance_constraints_are_rods_runs_as_before(tmp_path):
+    """A distance constraint of fixed length is a rod, not a string: the quasi-static
+    start (which places strings) is not tried, and the run goes through (a review found
+    it raising 'has no strings' from the string placement)."""
+    import vitraj
+    from vitraj.model.files import load_model, models_dir
+    from vitraj.pipeline import run_tracking
+
+    text = (models_dir() / "marionette_arm.toml").read_text()
+    assert 'length_config = "string_length"' in text
+    rod = tmp_path / "rod_arm.toml"
+    rod.write_text(text.replace('length_config = "string_length"', "length = 2.5077")
+                   .replace('stand = "stand_marionette_arm.toml"', "# no stand"))
+    model = load_model(rod)
+    t = np.arange(41) * 0.01
+    q = np.column_stack([0.3 + 0.2 * t, 0.4 + 0 * t, 0.5 + 0 * t, 2.5 + 0 * t])
+    run = run_tracking(model, vitraj.Desired.from_arrays(t, q, model=model), 0.01, max_iter=5)
+    assert run.start["start"] == "desired" and "candidates" not in run.start
+    assert np.all(np.isfinite(run.result.trajectory.X))

@@ -171,9 +171,10 @@ def test_held_start_within_the_stand_comes_first():
 
 def test_no_held_start_far_along_the_motion_when_the_first_pose_has_none():
     """The bundled wave with a 2 N floor: no string pulling 4 N holds the desired first
-    pose (nor the rest at the end), though mid-wave poses are held; the start stays at
-    the desired first pose instead of jumping to one of those (measured: 217 against
-    3,811 after 100 iterations, docs/constraints.md §4)."""
+    pose (nor the rest at the end), though mid-wave poses are held; the initial state
+    stays at the desired first pose instead of jumping to one of those (measured when the
+    inputs were held too: 217 against 3,811 after 100 iterations, docs/constraints.md §4;
+    the inputs from there are now the quasi-static ones, which track better)."""
     model = load_model(models_dir() / "marionette_arm.toml")
     desired = desired_trajectory(read_animation(models_dir() / "waving_arm.anim.toml"),
                                  load_mapping(models_dir() / "waving_arm.map.toml"), model, 0.01)

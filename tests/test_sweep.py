@@ -408,7 +408,8 @@ def test_a_directory_of_another_sweep_or_one_in_use_is_refused(tmp_path, inproc,
     a.write_text(TWO.replace("0.1, 1.0", "0.1, 1.0, 2.0"))
     assert main(["sweep", str(a), "--out", str(out), "--scheduler", inproc]) == 0
     assert "3 cases, 2 finished already" in capsys.readouterr().out
-    # a sweep running in it now (its lock held) is refused; a dead process's lock is not
+    # a sweep running in it now (its lock held) is refused; a lock file a dead process left
+    # behind (its flock gone with it) does not block
     from vitraj.sweep import SWEEP_LOCK, _Lock
 
     with _Lock(out):

@@ -568,6 +568,8 @@ def _execute(model, desired, settings, *, observers=(), say=None, model_path=Non
                                            min_tension=min_tension, joint_limits=cons["joint_limits"], **loop,
                                            **settings["barrier"])
     start = getattr(run_, "start", None) or {}
+    if held is not None and start.get("start") == "given":  # the problem's string-held start
+        start["start"] = "string-held"
     if say and start.get("start") == "quasi-static":
         names = {"desired": "the desired first pose", "held": "the held pose", "given": "the given pose"}
         other = ", ".join(f"{v:.6g} from {names.get(k, k)}" for k, v in start["candidates"].items()

@@ -251,8 +251,10 @@ class TrackingRun:
     initial trajectory, the :class:`~vitraj.optimize.pronto.OptimizationResult`, the
     weights as a dict, the optimizer problem (its ``barrier`` holds the constraints)
     and, for the discrete method, which start :func:`tracking_problem` took
-    (``start``: ``"start"`` one of "desired", "given", "held", "quasi-static", and the
-    tracking costs of the ``"candidates"`` it compared)."""
+    (``start``: ``"start"`` one of "desired" (the desired first pose at rest), "given"
+    (the ``q0`` passed, e.g. a string-held start), "held" (the held pose of a desired
+    pose, chosen among candidates), "quasi-static", and the tracking costs of the
+    ``"candidates"`` it compared)."""
 
     model: object
     system: DiscreteSystem
@@ -317,10 +319,12 @@ def quasi_static_start(system, desired, X0, stand=None, margin=0.1):
     desired poses at rest (:func:`vitraj.dynamics.holding.quasi_static_inputs`, every
     :data:`QUASI_STATIC_SPACING` s), played open loop from the state ``X0`` (force
     inputs 0). With a ``stand`` each axis's path is scaled about its start, by the largest
-    factor up to 1 that keeps it within the axis's position, speed and acceleration limits
-    as the optimizer keeps them (times 0.97), so that the stand's rows hold: the path's
-    shape with less travel. Returns the :class:`~vitraj.dynamics.discrete.DiscreteTrajectory`,
-    or None when the open-loop simulation fails (a fast motion's inputs played at rest)."""
+    factor up to 1 that keeps it 3 % inside the axis's position, speed and acceleration
+    limits as the optimizer keeps them (unscaled when none binds), so that the stand's
+    rows hold: the path's shape with less travel. ``X0`` is at rest (the acceleration rows
+    of the first step are taken from zero kinematic velocity). Returns the
+    :class:`~vitraj.dynamics.discrete.DiscreteTrajectory`, or None when the open-loop
+    simulation fails (a fast motion's inputs played at rest)."""
     from .dynamics.holding import quasi_static_inputs
 
     model, dt = system.model, system.dt
@@ -336,7 +340,7 @@ def quasi_static_start(system, desired, X0, stand=None, margin=0.1):
             d = path[:, j] - start[j]
             v = np.diff(path[:, j]) / dt
             a = np.diff(np.r_[0.0, v]) / dt               # from rest
-            room = [1.0]
+            room = [np.inf]                               # the largest factor each limit allows
             if d.max() > 0:
                 room.append((high - start[j]) / d.max())
             if d.min() < 0:
@@ -345,12 +349,21 @@ def quasi_static_start(system, desired, X0, stand=None, margin=0.1):
                 room.append(v_max / np.abs(v).max())
             if np.abs(a).max() > 0:
                 room.append(a_max / np.abs(a).max())
-            path[:, j] = start[j] + 0.97 * max(0.0, min(room)) * d
+            path[:, j] = start[j] + min(1.0, 0.97 * max(0.0, min(room))) * d  # 3 % inside a limit that binds
     U = np.zeros((len(path) - 1, system.nU))
     U[:, system.nu:] = path[1:]
     try:
         return system.simulate(X0, U)
     except (ConvergenceError, SingularPoseError, np.linalg.LinAlgError):
+        return None
+
+
+def _quasi_static_candidate(system, desired, X0, stand, margin):
+    """:func:`quasi_static_start`, or None when the model's strings cannot be placed that
+    way (e.g. a string whose two ends both move with kinematic configurations)."""
+    try:
+        return quasi_static_start(system, desired, X0, stand, margin=margin)
+    except ValueError:
         return None
 
 
@@ -398,8 +411,8 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
     within ``stand``) replaces it when it ranks first: every constraint row strictly
     kept before any not, then the lower tracking cost (docs/constraints.md §4, "The
     quasi-static start"). ``start_info`` (a dict, optional) gets ``"start"`` (which:
-    "desired", "given", "held" or "quasi-static") and ``"candidates"`` (the tracking
-    costs compared).
+    "desired", "given" (``q0``), "held" or "quasi-static", as :class:`TrackingRun`
+    ``start``) and ``"candidates"`` (the tracking costs compared).
 
     ``per_step``: the keyword weights of before (``momentum_weight``,
     ``kinematic_velocity_weight``, ``input_weight``, ``kinematic_acceleration_weight``,
@@ -458,13 +471,15 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
             if best is not None:
                 eta0 = best[1]
                 origin = "held"
-    if min_tension is not None and string_rows(model) and not given and initial == "auto" and len(system.K):
-        # the quasi-static inputs as another candidate: taken when it keeps every row
-        # strictly and tracks better (docs/constraints.md §4, "The quasi-static start")
+    strings = any(c.length_config for c, _ in string_rows(model).values())  # not rods alone
+    if min_tension is not None and strings and not given and initial == "auto" and len(system.K):
+        # the quasi-static inputs as another candidate, taken when it ranks first: a start
+        # that keeps every row strictly before one that does not, then the lower tracking
+        # cost (docs/constraints.md §4, "The quasi-static start")
         from .optimize.barrier import Barrier
 
         rows = Barrier(tracking_constraints(system, stand, min_tension, True), dt)
-        candidate = quasi_static_start(system, desired, eta0.X[0], stand, margin=2 * min_tension)
+        candidate = _quasi_static_candidate(system, desired, eta0.X[0], stand, 2 * min_tension)
 
         def rank(eta):  # a start that keeps every row first, then the lower tracking cost
             return (not rows.min_scaled(eta) > 0, cost.value(eta.X, eta.U))

@@ -790,7 +790,8 @@ def quasi_static_inputs(model, desired, dt, start, *, spacing: float = 0.2, marg
     ----------
     model : Model
     desired : DesiredTrajectory
-        ``q`` (N+1, nq) on the step ``dt``; ``weights`` weigh the poses' configurations.
+        ``q`` (N+1, nq) on the step ``dt`` (the poses are not moved, so its weights do
+        not matter here).
     dt : float
         Time step [s].
     start : array_like, shape (nk,)
@@ -814,7 +815,7 @@ def quasi_static_inputs(model, desired, dt, start, *, spacing: float = 0.2, marg
     steps = list(range(0, N + 1, every)) + ([N] if N % every else [])
     knots = [np.asarray(start, dtype=float)]
     for k in steps[1:]:
-        held = hold_pose(model, desired.q[k], weights=desired.weights, margin=margin, fix_pose=True)
+        held = hold_pose(model, desired.q[k], margin=margin, fix_pose=True)
         knots.append(np.asarray(held.q, dtype=float)[K])
     if len(steps) < 2:
         return np.tile(knots[0], (N + 1, 1))

@@ -98,8 +98,8 @@ META = {
     "final_cost": "tracking cost of the result (without the barrier)",
     "final_objective": "the optimizer's cost (tracking + barrier)", "barrier_cost": "their difference",
     "initial_cost": "tracking cost of the initial trajectory",
-    "initial": "which start the run took (start: desired, given, held or quasi-static) and the tracking costs "
-               "of the candidates compared (candidates)",
+    "initial": "which start the run took (start: desired, string-held, given, held or quasi-static; "
+               "vitraj.pipeline.TrackingRun) and the tracking costs of the candidates compared (candidates)",
     "optimizer_time_s": "optimizer wall time [s]",
     "strings": "per string: min_tension_N, max_tension_N, pushing_s",
     "stand": "the stand file the inputs are kept within, or null",

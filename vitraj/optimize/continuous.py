@@ -960,6 +960,9 @@ class ContinuousProblem:
         cont = Continuation(self.barrier, (eps0, old.epsilon_final), old.shrink, self.restart_delta, old.delta_shrink,
                             old.max_infeasible_stages, old.stage_tol, max(old.feasibility_epsilon * eps0 / old.epsilon0,
                                                                           eps0))
+        # the feasibility phase of a restart keeps its barrier at the restart's eps0 (100 times
+        # the eps reached), not ten times it: the discrete start's factor was not measured here
+        cont.feasibility_barrier_factor = 1.0
         cont.start(eta)
         self.continuation = cont
         self._continuations.append(cont)
