@@ -365,6 +365,7 @@ def test_a_model_whose_distance_constraints_are_rods_runs_as_before(tmp_path):
     model = load_model(rod)
     t = np.arange(41) * 0.01
     q = np.column_stack([0.3 + 0.2 * t, 0.4 + 0 * t, 0.5 + 0 * t, 2.5 + 0 * t])
-    run = run_tracking(model, vitraj.Desired.from_arrays(t, q, model=model), 0.01, max_iter=5)
+    with pytest.warns(OptimizationWarning):  # stopped at 5 iterations, on purpose
+        run = run_tracking(model, vitraj.Desired.from_arrays(t, q, model=model), 0.01, max_iter=5)
     assert run.start["start"] == "desired" and "candidates" not in run.start
     assert np.all(np.isfinite(run.result.trajectory.X))
