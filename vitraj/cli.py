@@ -451,7 +451,7 @@ def build_parser():
     s.add_argument("--workers", type=_number(int, lambda v: v >= 1, "a positive integer"), default=None,
                    help="worker processes of the local cluster (default: one per core)")
     s.add_argument("--force", action="store_true", help="run finished cases again (default: skip them)")
-    s.add_argument("--timeout", type=positive_seconds, default=30.0, help="seconds to wait for --scheduler")
+    s.add_argument("--timeout", type=positive_seconds, default=30.0, help="seconds to wait for --scheduler (default 30)")
     common(s)
     s = sub.add_parser("simulate", help="simulate a model with its kinematic inputs held")
     s.add_argument("model", nargs="?", help="model file (default: models/marionette_arm.toml)")
