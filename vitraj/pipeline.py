@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .dynamics.discrete import DiscreteSystem
-from .dynamics.strings import string_rows, string_tensions, world_points
+from .dynamics.strings import has_strings, string_rows, string_tensions, world_points
 from .dynamics.vi import ConvergenceError, MidpointVI, SingularPoseError, project_configuration, singular_constraints
 from .model.elements import DistanceConstraint
 from .optimize.constraints import (
@@ -471,11 +471,9 @@ def tracking_problem(model, desired, dt, weights=None, tol=1e-11, min_tension=No
             if best is not None:
                 eta0 = best[1]
                 origin = "held"
-    strings = any(c.length_config for c, _ in string_rows(model).values())  # not rods alone
-    if min_tension is not None and strings and not given and initial == "auto" and len(system.K):
-        # the quasi-static inputs as another candidate, taken when it ranks first: a start
-        # that keeps every row strictly before one that does not, then the lower tracking
-        # cost (docs/constraints.md §4, "The quasi-static start")
+    if min_tension is not None and has_strings(model) and not given and initial == "auto" and len(system.K):
+        # the quasi-static inputs as another candidate (docs/constraints.md §4, "The
+        # quasi-static start")
         from .optimize.barrier import Barrier
 
         rows = Barrier(tracking_constraints(system, stand, min_tension, True), dt)
@@ -504,7 +502,7 @@ def tracking_constraints(system, stand=None, min_tension=DEFAULT_MIN_TENSION, jo
     outside it the VI step has no solution; off by default: measured to cost the hard
     waves iterations without making ``bent_back`` converge, docs/constraints.md §4)."""
     out = []
-    if min_tension is not None and any(c.length_config for c, _ in string_rows(system.model).values()):
+    if min_tension is not None and has_strings(system.model):
         out.append(TensionLimit(system, min_tension))
     if stand is not None:
         out.append(stand_limits(system, stand))

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..model.elements import DistanceConstraint
 
-__all__ = ["string_rows", "world_points", "string_tensions", "continuous_string_tensions", "tension_summary",
+__all__ = ["string_rows", "has_strings", "world_points", "string_tensions", "continuous_string_tensions", "tension_summary",
            "describe_tension", "TENSION_RTOL"]
 
 
@@ -39,6 +39,12 @@ def string_rows(model) -> dict:
             rows[c.name] = (c, offset)
         offset += c.size
     return rows
+
+
+def has_strings(model) -> bool:
+    """Whether some distance constraint of ``model`` has a kinematic length: a string,
+    which only pulls (fixed-length ones are rods, which may push)."""
+    return any(c.length_config for c, _ in string_rows(model).values())
 
 
 def world_points(model, q, points) -> np.ndarray:

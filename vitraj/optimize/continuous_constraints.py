@@ -349,10 +349,10 @@ def continuous_constraints(dynamics, stand=None, min_tension=DEFAULT_MIN_TENSION
     """The constraints of a marionette run in continuous time: every string's tension at
     least ``min_tension`` [N] (None: strings may push), the strings within ``stand``'s
     axis limits (None: no stand), and the model's joint limits (``joint_limits``)."""
-    from ..dynamics.strings import string_rows
+    from ..dynamics.strings import has_strings
 
     out: list = []
-    if min_tension is not None and any(c.length_config for c, _ in string_rows(dynamics.model).values()):
+    if min_tension is not None and has_strings(dynamics.model):
         out.append(ContinuousTensionLimit(dynamics, min_tension))
     if stand is not None:
         out.append(continuous_stand_limits(dynamics, stand))
