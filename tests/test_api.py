@@ -279,3 +279,26 @@ def test_from_arrays_weights_default_to_a_mapping_files():
     arrays = vitraj.Desired.from_arrays(mapped.t, mapped.q, model=model, mapped=mapped.mapped)
     np.testing.assert_array_equal(arrays.weights, mapped.weights)
     np.testing.assert_array_equal(arrays.weights[mapped.mapped], 100.0)
+
+
+def test_held_start_below_the_floor_is_named_before_the_run(tmp_path):
+    """A hold below the tension floor starts infeasible: before the run the console names
+    the strings the start holds below the floor, with their tensions, and the floor that
+    would start within it (the hold); a hold at the floor says nothing."""
+    runs = {}
+    for name, floor in (("over", 9.0), ("within", 0.1)):
+        (tmp_path / name).mkdir()
+        path = short_problem(tmp_path / name, **{"[initial]": 'pose = "hold"\nhold = 0.1',
+                                                  "[constraints]": f'stand = "none"\nmin_tension = {floor}'})
+        lines = []
+        result = vitraj.run(vitraj.load_problem(path), say=lines.append)
+        runs[name] = (result, [line for line in lines if line.startswith("note:")], lines)
+    result, notes, _ = runs["over"]
+    tension = result.meta["hold"]["tensions_N"]["string"]
+    assert 0.1 <= tension < 9.0  # held at the hold, below the floor
+    assert notes == [f"note: the start's string pulls {tension:.3g} N, below the 9 N floor (the hold asks for "
+                     "0.1 N): the run starts infeasible and must first raise them, which may fail; a floor of at "
+                     "most the hold (--min-tension 0.1) starts within it"]
+    result, notes, lines = runs["within"]
+    assert result.meta["hold"]["tensions_N"]["string"] >= 0.1 - 1e-9
+    assert notes == [] and any(line.startswith("string-held start") for line in lines)

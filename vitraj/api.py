@@ -550,6 +550,13 @@ def _execute(model, desired, settings, *, observers=(), say=None, model_path=Non
         if not held.held:
             raise NoHeldStartError(f"no string-held start near the first pose: {held.message}")
         q0 = held.q
+        if say and min_tension is not None:
+            slack = _below_floor(held.tensions, min_tension)
+            if slack:
+                hold = settings["initial"]["hold"]
+                say(f"note: {slack}, below the {min_tension:g} N floor (the hold asks for {hold:g} N): the "
+                    f"run starts infeasible and must first raise them, which may fail; a floor of at most "
+                    f"the hold (--min-tension {hold:g}) starts within it")
     opt = settings["optimizer"]
     schedule = [(s[0], s[1] if len(s) > 1 else None) for s in opt["schedule"]]
     loop = {"atol": opt["atol"], "rtol": opt["rtol"]}
@@ -582,6 +589,16 @@ def _execute(model, desired, settings, *, observers=(), say=None, model_path=Non
                              model_path=model_path or _model_file(model), extra_meta=extra)
     result.settings = settings
     return result
+
+
+def _below_floor(tensions: dict, floor: float) -> str:
+    """``"the start's l_hand_string pulls 0.31 N, r_hand_string 0.224 N"`` for the strings
+    of ``tensions`` [N] below ``floor`` [N]; ``""`` when none is."""
+    low = [(n, t) for n, t in tensions.items() if t < floor]
+    if not low:
+        return ""
+    first, rest = low[0], low[1:]
+    return ", ".join([f"the start's {first[0]} pulls {first[1]:.3g} N"] + [f"{n} {t:.3g} N" for n, t in rest])
 
 
 def _model_file(model):
