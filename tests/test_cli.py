@@ -85,6 +85,7 @@ def test_default_optimize_keeps_strings_pulling_within_the_stand(tmp_path, capsy
     assert r["tension"][:, 0].min() >= 0.5 - 1e-6
     assert prepare_sequence(load_result(out), stand).x.shape == (251, 2)
     assert meta["constraints"]["stages"][-1]["epsilon"] == pytest.approx(0.01)
+    assert meta["constraints"]["full_stretch"] == []  # the string keeps its leverage throughout
     # without the limits the raise sends the string origin beyond the carriage's end
     free = tmp_path / "free"
     assert main(["optimize", "--duration", "2.5", "--stand", "none", "--min-tension", "none",
@@ -101,6 +102,29 @@ def test_default_optimize_keeps_strings_pulling_within_the_stand(tmp_path, capsy
         capsys.readouterr()
         assert main(["optimize", *bad, "--out", str(tmp_path / "c"), "-q"]) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_full_stretch_is_named_per_string(capsys):
+    """constraints.full_stretch on the console: one line per string with its closest
+    approach, total time and intervals; nothing without intervals."""
+    import argparse
+
+    from vitraj.cli import _say_full_stretch
+
+    args = argparse.Namespace(quiet=False)
+    _say_full_stretch(args, {"full_stretch": []})
+    assert capsys.readouterr().out == ""
+    runs = [{"string": "string", "t_start": 5.41, "t_end": 5.97, "min_slack_m": 0.00047, "reach_m": 0.5077},
+            {"string": "string", "t_start": 0.5, "t_end": 0.52, "min_slack_m": 0.004, "reach_m": 0.5077},
+            {"string": "other", "t_start": 1.0, "t_end": 1.1, "min_slack_m": 0.002, "reach_m": 0.34}]
+    _say_full_stretch(args, {"full_stretch": runs})
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2
+    assert lines[0].startswith("at full stretch: string 'string' within 0.47 mm of it for 0.58 s "
+                               "(5.41-5.97 s, 0.50-0.52 s): its hook's chain lies straight along it")
+    assert lines[1].startswith("at full stretch: string 'other' within 2 mm of it for 0.10 s (1.00-1.10 s)")
+    _say_full_stretch(argparse.Namespace(quiet=True), {"full_stretch": runs})
+    assert capsys.readouterr().out == ""
 
 
 def test_a_run_that_does_not_converge_says_so(tmp_path, capsys):

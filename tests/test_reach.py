@@ -13,7 +13,7 @@ from vitraj.dynamics.holding import hold_pose, string_geometry
 from vitraj.dynamics.strings import string_tensions, world_points
 from vitraj.dynamics.vi import MidpointVI
 from vitraj.model.files import load_model, models_dir
-from vitraj.optimize.constraints import chain_reach, reach_limits
+from vitraj.optimize.constraints import chain_reach, full_stretch_intervals, reach_limits
 
 ROOT = models_dir().parent
 UPPER, FORE, BAR = 0.25, 0.2577, 2.0   # m: models/marionette_arm.toml's links and bar height
@@ -67,6 +67,27 @@ def test_reach_rows_are_the_extreme_distances(arm):
     assert kept.names[0] == "string length <= reach - 0.01 m" and con.names[0] == "string length <= reach"
     with pytest.raises(ValueError, match="non-negative length"):
         reach_limits(sysd, margin=-0.01)
+
+
+def test_full_stretch_intervals_are_the_steps_within_one_percent_of_the_reach(arm):
+    """constraints.full_stretch: the runs of steps whose string is within 1 % of R of
+    d + R (closed form: string lengths set that far short of full stretch at x = 0.4 m),
+    with their times (step k's input is the configuration at t = (k + 1) dt) and slack."""
+    _, sysd = arm
+    R = UPPER + FORE
+    d = np.hypot(0.4, BAR)
+    slack = np.full(12, 0.2)
+    slack[[2, 3, 4]] = [0.004, 0.0005, 0.003]   # within 5.08 mm: one run of three steps
+    slack[7] = 0.00507                          # just inside (1 % of R is 5.077 mm)
+    slack[9] = 0.0051                           # just outside
+    U = np.column_stack([np.full(12, 0.4), d + R - slack])
+    out = full_stretch_intervals(sysd, _eta(sysd, U))
+    assert [(r["t_start"], r["t_end"]) for r in out] == [pytest.approx((0.02, 0.05)), pytest.approx((0.07, 0.08))]
+    assert out[0]["string"] == "string" and out[0]["min_slack_m"] == pytest.approx(0.0005, abs=1e-12)
+    assert out[1]["min_slack_m"] == pytest.approx(0.00507, abs=1e-12) and out[0]["reach_m"] == pytest.approx(R)
+    assert full_stretch_intervals(sysd, _eta(sysd, U), fraction=0.001) == [
+        {"string": "string", "t_start": pytest.approx(0.03), "t_end": pytest.approx(0.04),
+         "min_slack_m": pytest.approx(0.0005, abs=1e-12), "reach_m": pytest.approx(R)}]
 
 
 def test_reach_jacobians_and_curvature_match_finite_differences(arm):

@@ -261,6 +261,7 @@ def cmd_optimize(args):
               f"and a motion closer to the animation may exist (result.json: converged, message){hint}",
               file=sys.stderr)
     _say_constraints(args, cons, converged=result.converged)
+    _say_full_stretch(args, cons)
     if result.replay is not None:
         _say_replay(args, result.replay, floor=cons.get("min_tension_N"), feasible=cons["feasible"])
     if cons["rows"] and not cons["feasible"]:
@@ -347,6 +348,23 @@ def _say_constraints(args, cons, converged=True):
             _say(args, f"violated: {name}, by up to {worst:.3g}, for {total:.2f} s ({spans})")
         else:
             _say(args, f"at its limit: {name} for {total:.2f} s ({spans}); {what}")
+
+
+def _say_full_stretch(args, cons):
+    """Name, per string, where the result holds it at full stretch
+    (``constraints.full_stretch``): the chain straight along the string, the model's
+    singular configuration, where the optimizer's steps become short."""
+    by_string = {}
+    for r in cons.get("full_stretch", []):
+        by_string.setdefault(r["string"], []).append(r)
+    for name, runs in by_string.items():
+        total = sum(r["t_end"] - r["t_start"] for r in runs)
+        spans = ", ".join(f"{r['t_start']:.2f}-{r['t_end']:.2f} s" for r in runs[:4]) + (" ..." if len(runs) > 4 else "")
+        closest = min(r["min_slack_m"] for r in runs)
+        _say(args, f"at full stretch: string '{name}' within {closest * 1e3:.2g} mm of it for {total:.2f} s "
+                   f"({spans}): its hook's chain lies straight along it there, a singular pose where the string "
+                   "holds the chain without leverage and the optimizer's steps become short (result.json: "
+                   "constraints.full_stretch; docs/constraints.md §4)")
 
 
 def _say_replay(args, replay, tolerance=0.02, floor=None, feasible=True):

@@ -104,7 +104,8 @@ META = {
     "strings": "per string: min_tension_N, max_tension_N, pushing_s",
     "stand": "the stand file the inputs are kept within, or null",
     "stand_hash": "SHA-256 of that stand file, or null",
-    "constraints": "what was imposed, feasible, worst_violation, barrier stages, active intervals",
+    "constraints": "what was imposed, feasible, worst_violation, barrier stages, active intervals, "
+                   "full_stretch (where a string is at full stretch, discrete only)",
     "discretization": "the replay on a finer step (vitraj.dynamics.replay), discrete only",
     "retarget": "retargeting summary or null", "hold": "string-held start summary or null",
     "problem": "the full resolved problem (vitraj.problem), or null for runs not made from one",
@@ -367,16 +368,22 @@ _META_TYPES = (("converged", (bool,), "true or false"), ("iterations", (int,), "
 def constraints_meta(run, min_tension, stand) -> dict:
     """``result.json``'s ``constraints``: what was imposed, whether it holds, the barrier
     stages and where the constraints shape the motion (what the animation asks for that
-    the marionette cannot do)."""
+    the marionette cannot do), and where a string is at full stretch."""
+    from ..dynamics.discrete import DiscreteSystem
+    from ..optimize.constraints import full_stretch_intervals
+
     problem = getattr(run, "problem", None)
     barrier = None if problem is None else getattr(problem, "barrier", None)
     meta = {"min_tension_N": min_tension, "stand": None if stand is None else stand.name,
             "joint_limits": {k: list(v) for k, v in run.model.config_limits.items()},
             "rows": [] if barrier is None else [n for c in barrier.constraints for n in c.names],
-            "feasible": True, "worst_violation": {}, "stages": [], "active": []}
+            "feasible": True, "worst_violation": {}, "stages": [], "active": [], "full_stretch": []}
+    eta = run.result.trajectory
+    system = getattr(run, "system", None)
+    if isinstance(system, DiscreteSystem):  # the singular configuration (docs/constraints.md §4)
+        meta["full_stretch"] = full_stretch_intervals(system, eta)
     if barrier is None:
         return meta
-    eta = run.result.trajectory
     worst = barrier.worst(eta)
     meta["feasible"] = bool(barrier.min_scaled(eta) > 0)
     meta["worst_violation"] = dict(sorted(((k, v) for k, v in worst.items() if v > 0), key=lambda kv: -kv[1]))

@@ -42,7 +42,8 @@ import numpy as np
 from ..dynamics.strings import string_rows
 
 __all__ = ["DEFAULT_MIN_TENSION", "TensionLimit", "LinearLimits", "ReachLimit", "ConfigurationLimits",
-           "axis_limits", "stand_limits", "configuration_limits", "chain_reach", "reach_limits", "unreachable_start"]
+           "axis_limits", "stand_limits", "configuration_limits", "chain_reach", "reach_limits", "unreachable_start",
+           "FULL_STRETCH_FRACTION", "full_stretch_intervals"]
 
 #: default floor on every string's tension [N]: strings only pull. The floor bounds the
 #: tension averaged over each step; 0.5 N leaves room for its variation within a 10 ms step,
@@ -428,6 +429,38 @@ def reach_limits(system, scale_fraction=0.2, margin=0.0) -> ReachLimit | None:
         return None
     s, A, R, o = zip(*found)
     return ReachLimit(system, s, A, R, o, scale_fraction * np.array(R), margin)
+
+
+#: how close to full stretch, as a fraction of its chain's reach, a string counts as at
+#: full stretch in :func:`full_stretch_intervals` (1 %: 5 mm on the arm; the converged
+#: optima of the bundled wave and the hard waves stay 90-200 mm away, bent_back's last
+#: iterate comes within 0.5 mm, docs/constraints.md §4)
+FULL_STRETCH_FRACTION = 0.01
+
+
+def full_stretch_intervals(system, eta, fraction=FULL_STRETCH_FRACTION) -> list:
+    """Where a string of ``eta`` is within ``fraction`` of its chain's reach of full
+    stretch (the first row of :class:`ReachLimit`: the chain almost straight along the
+    string, the model's singular configuration, where the string fixes the pose without
+    leverage and the optimizer's steps become short; docs/constraints.md §4).
+
+    Returns one dict per interval of consecutive steps: ``string``, ``t_start`` and
+    ``t_end`` [s] (the steps' string inputs, as :meth:`Barrier.report` counts them),
+    ``min_slack_m`` (the smallest ``d + R - L`` there, m) and ``reach_m`` (``R``); ``[]``
+    when the model has no string with a reach."""
+    rows = reach_limits(system)
+    if rows is None:
+        return []
+    slack = rows.values(eta)[:, 0::2]
+    out = []
+    for j, s in enumerate(rows.strings):
+        steps = np.flatnonzero(slack[:, j] < fraction * rows.reach[j])
+        if not steps.size:
+            continue
+        for run in np.split(steps, np.flatnonzero(np.diff(steps) > 1) + 1):
+            out.append({"string": s.name, "t_start": float(run[0] * system.dt), "t_end": float((run[-1] + 1) * system.dt),
+                        "min_slack_m": float(slack[run, j].min()), "reach_m": float(rows.reach[j])})
+    return sorted(out, key=lambda r: (r["t_start"], r["string"]))
 
 
 class ConfigurationLimits:
