@@ -364,7 +364,7 @@ def _say_full_stretch(args, cons):
         _say(args, f"at full stretch: string '{name}' within {closest * 1e3:.2g} mm of it for {total:.2f} s "
                    f"({spans}): its hook's chain lies straight along it there, a singular pose where the string "
                    "holds the chain without leverage and the optimizer's steps become short (result.json: "
-                   "constraints.full_stretch; docs/constraints.md §4)")
+                   "constraints.full_stretch; docs/constraints.md §5)")
 
 
 def _say_replay(args, replay, tolerance=0.02, floor=None, feasible=True):

@@ -380,7 +380,7 @@ def constraints_meta(run, min_tension, stand) -> dict:
             "feasible": True, "worst_violation": {}, "stages": [], "active": [], "full_stretch": []}
     eta = run.result.trajectory
     system = getattr(run, "system", None)
-    if isinstance(system, DiscreteSystem):  # the singular configuration (docs/constraints.md §4)
+    if isinstance(system, DiscreteSystem):  # the singular configuration (docs/constraints.md §5)
         meta["full_stretch"] = full_stretch_intervals(system, eta)
     if barrier is None:
         return meta

@@ -433,8 +433,8 @@ def reach_limits(system, scale_fraction=0.2, margin=0.0) -> ReachLimit | None:
 
 #: how close to full stretch, as a fraction of its chain's reach, a string counts as at
 #: full stretch in :func:`full_stretch_intervals` (1 %: 5 mm on the arm; the converged
-#: optima of the bundled wave and the hard waves stay 90-200 mm away, bent_back's last
-#: iterate comes within 0.5 mm, docs/constraints.md §4)
+#: optima of the bundled wave, straight_arm and overhead stay 90-200 mm away, bent_back's
+#: last iterate comes within 0.5 mm; docs/constraints.md §5)
 FULL_STRETCH_FRACTION = 0.01
 
 
@@ -442,7 +442,7 @@ def full_stretch_intervals(system, eta, fraction=FULL_STRETCH_FRACTION) -> list:
     """Where a string of ``eta`` is within ``fraction`` of its chain's reach of full
     stretch (the first row of :class:`ReachLimit`: the chain almost straight along the
     string, the model's singular configuration, where the string fixes the pose without
-    leverage and the optimizer's steps become short; docs/constraints.md §4).
+    leverage and the optimizer's steps become short; docs/constraints.md §5).
 
     Returns one dict per interval of consecutive steps: ``string``, ``t_start`` and
     ``t_end`` [s] (the steps' string inputs, as :meth:`Barrier.report` counts them),
