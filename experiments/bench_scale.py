@@ -142,7 +142,7 @@ def run_case(case: str, repeats: int, iterations: int) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         run = run_tracking(model, desired, dt, stand=stand, weights=weights, max_iter=iterations,
-                           schedule="newton")
+                           schedule="newton", stand_homotopy=False)  # one run per row: its own iterations
     wall = time.perf_counter() - t0
     peak = memory_peak(reset) - before
     history = run.result.history

@@ -127,6 +127,31 @@ def test_full_stretch_is_named_per_string(capsys):
     assert capsys.readouterr().out == ""
 
 
+def test_the_homotopy_is_told_on_the_console(capsys):
+    """initial.homotopy on the console: what each of the three runs reached and which
+    result was kept; nothing when the run took none."""
+    import argparse
+
+    from vitraj.cli import _say_homotopy
+
+    args = argparse.Namespace(quiet=False)
+    _say_homotopy(args, None)
+    assert capsys.readouterr().out == ""
+    run = {"direct": {"iterations": 35, "converged": False, "feasible": True, "tracking_cost": 59944.7},
+           "without_stand": {"iterations": 30, "converged": True, "feasible": True, "tracking_cost": 320.365},
+           "within_stand": {"iterations": 100, "converged": False, "feasible": True, "tracking_cost": 2952.24},
+           "kept": "within_stand"}
+    _say_homotopy(args, run)
+    assert capsys.readouterr().out == (
+        "homotopy: within the stand the run ended at tracking cost 59944.7 after 35 iterations (not converged); "
+        "without the stand 320.365 after 30 (converged); from there within the stand 2952.24 after 100 (not "
+        "converged); kept: the result above (result.json: initial.homotopy)\n")
+    run["within_stand"]["feasible"], run["kept"] = False, "direct"
+    _say_homotopy(args, run)
+    out = capsys.readouterr().out
+    assert "2952.24 after 100 (not converged, infeasible); kept the direct run: the homotopy ended infeasible" in out
+
+
 def test_a_run_that_does_not_converge_says_so(tmp_path, capsys):
     """A run stopped before it converged keeps every constraint (exit 0), but it is not
     an optimum: a warning says so even with --quiet, and the limits it sits at are not

@@ -316,7 +316,7 @@ def prepare_kernels(model, method="discrete", say=None) -> float:
 
 
 def _settings(method, dt, weights, constraints, schedule, initial, hold, max_iter, atol, rtol, integrator_tol,
-              barrier, continuous, follow=None):
+              barrier, continuous, follow=None, stand_homotopy=None):
     """The problem tables of :func:`track`'s arguments (None: the problem default)."""
     raw = {"method": method, "dt": dt}
     if isinstance(weights, Weights):
@@ -334,7 +334,7 @@ def _settings(method, dt, weights, constraints, schedule, initial, hold, max_ite
     raw["constraints"] = cons
     raw["initial"] = {"pose": initial, "hold": hold, "follow": follow}
     opt = {"schedule": _schedule_value(schedule), "max_iter": max_iter, "atol": atol, "rtol": rtol,
-           "integrator_tol": integrator_tol}
+           "integrator_tol": integrator_tol, "stand_homotopy": stand_homotopy}
     raw["optimizer"] = {k: v for k, v in opt.items() if v is not None}
     raw["barrier"] = dict(barrier or {})
     raw["continuous"] = dict(continuous or {})
@@ -382,7 +382,7 @@ def _validate_settings(raw: dict, source: str) -> dict:
 
 def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="auto", method="discrete",
           initial="auto", hold=None, follow=None, max_iter=100, atol=None, rtol=None, integrator_tol=None,
-          barrier=None, continuous=None, observers=(), say=None) -> Result:
+          stand_homotopy=None, barrier=None, continuous=None, observers=(), say=None) -> Result:
     """Optimize ``model`` to track ``desired``.
 
     Parameters
@@ -418,6 +418,12 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
         The loop's stop test, ``-Dg.zeta <= max(atol, rtol * g)`` (None: 1e-9 and 1e-8).
     integrator_tol : float, optional
         The midpoint VI's Newton tolerance (None: 1e-11).
+    stand_homotopy : bool, optional
+        When a discrete run within a stand stops before converging (not at the
+        iteration limit), try again through the stand-free problem and keep the better
+        feasible result
+        (:func:`~vitraj.pipeline.run_tracking`; None: True, the problem default
+        ``optimizer.stand_homotopy``).
     barrier : dict, optional
         Options of :func:`~vitraj.optimize.barrier.solve_with_barrier` (``epsilon``,
         ``shrink``, ...).
@@ -458,7 +464,7 @@ def track(model, desired, dt=None, *, weights=None, constraints=None, schedule="
     elif abs(float(dt) - step) > 1e-9 * step:
         raise ValueError(f"dt = {dt} s differs from the desired trajectory's step {step:g} s")
     raw = _settings(method, float(dt), weights, constraints, schedule, initial, hold, max_iter, atol, rtol,
-                    integrator_tol, barrier, continuous, follow)
+                    integrator_tol, barrier, continuous, follow, stand_homotopy)
     settings = _validate_settings(raw, "vitraj.track")
     return _execute(model, Desired._of(desired), settings, observers=observers, say=say)
 
@@ -565,7 +571,7 @@ def _execute(model, desired, settings, *, observers=(), say=None, model_path=Non
         if method == "discrete":
             run_ = run_tracking(model, desired, dt, schedule=schedule, max_iter=opt["max_iter"], observers=observers,
                                 stand=stand, min_tension=min_tension, joint_limits=cons["joint_limits"], q0=q0,
-                                weights=weights, tol=opt["integrator_tol"],
+                                weights=weights, tol=opt["integrator_tol"], stand_homotopy=opt["stand_homotopy"],
                                 initial="desired" if settings["initial"]["pose"] == "desired" else "auto",
                                 **loop, **settings["barrier"])
         else:

@@ -252,6 +252,7 @@ def cmd_optimize(args):
     _say(args, f"{'converged' if result.converged else 'NOT converged'} ({meta['message']}) after "
                f"{meta['iterations']} iterations in {meta['optimizer_time_s']:.3f} s of optimizer time; cost "
                f"{meta['initial_cost']:.6g} -> {meta['final_cost']:.6g}; wrote {out}")
+    _say_homotopy(args, (meta.get("initial") or {}).get("homotopy"))
     _say_strings(args, meta["strings"])
     cons = meta["constraints"]
     if not result.converged and (not cons["rows"] or cons["feasible"]):
@@ -272,6 +273,24 @@ def cmd_optimize(args):
     return 0
 
 
+def _say_homotopy(args, homotopy):
+    """Say what the homotopy through the stand-free problem did (``initial.homotopy``,
+    :func:`vitraj.pipeline.run_tracking`), when the run took one."""
+    if not homotopy:
+        return
+    d, f, w = homotopy["direct"], homotopy["without_stand"], homotopy["within_stand"]
+
+    def state(r):
+        return ("converged" if r["converged"] else "not converged") + ("" if r["feasible"] else ", infeasible")
+
+    kept = ("kept: the result above" if homotopy["kept"] == "within_stand" else
+            "kept the direct run: the homotopy ended " + ("infeasible" if not w["feasible"] else "tracking worse"))
+    _say(args, f"homotopy: within the stand the run ended at tracking cost {d['tracking_cost']:.6g} after "
+               f"{d['iterations']} iterations ({state(d)}); without the stand {f['tracking_cost']:.6g} after "
+               f"{f['iterations']} ({state(f)}); from there within the stand {w['tracking_cost']:.6g} after "
+               f"{w['iterations']} ({state(w)}); {kept} (result.json: initial.homotopy)")
+
+
 def _iteration_notes(notes, method) -> str:
     """The progress line's short account of an iteration's notes
     (:attr:`~vitraj.optimize.pronto.IterationRecord.fallbacks`) for the ``method`` it
@@ -288,7 +307,7 @@ def _iteration_notes(notes, method) -> str:
             head = part.split(":")[0]
             if head in METHOD_ORDER and head != method:
                 item = f"fallback from {head}"
-            elif head == "barrier":
+            elif head in ("barrier", "homotopy"):
                 item = part
             elif part.startswith("line search failed"):
                 item = "line search failed"
@@ -331,8 +350,8 @@ def _say_constraints(args, cons, converged=True):
     """Name, per constraint row, the time the result spends at its bound. Of an optimum
     that is what the marionette can do instead of what the animation asks; of a run that
     did not converge it is only what shapes that result (a better motion may exist: the
-    hard waves and two random gestures within the stand end at 1.8-29 times the cost
-    IPOPT finds, docs/constraints.md §5)."""
+    hard waves within the stand end at up to 2.3 times the cost IPOPT finds, after the
+    homotopy through the stand-free problem, docs/constraints.md §5)."""
     if not cons["active"]:
         return
     by_row = {}

@@ -523,7 +523,7 @@ def tracking_optimizer(system, cost, constraints=()):
 
 def run_tracking(model, desired, dt, schedule=None, max_iter=100, observers=(), stand=None,
                  min_tension=DEFAULT_MIN_TENSION, joint_limits=True, q0=None, weights=None, tol=1e-11,
-                 initial="auto", **options):
+                 initial="auto", stand_homotopy=True, **options):
     """Optimize ``model`` to track ``desired`` (a DesiredTrajectory) with every string
     pulling at least ``min_tension`` [N] (None: no floor), within ``stand``'s limits if
     given, and within the model's joint limits (:func:`tracking_constraints`), with the
@@ -533,7 +533,13 @@ def run_tracking(model, desired, dt, schedule=None, max_iter=100, observers=(), 
     Schedule: without constraints the seed paper's (steepest descent for 4 iterations,
     then Newton); with constraints Newton from the start (steepest descent in the
     identity metric makes tiny steps against a barrier). ``options`` go to
-    :meth:`DiscreteProblem.solve` (e.g. the barrier's ``epsilon``). Returns TrackingRun."""
+    :meth:`DiscreteProblem.solve` (e.g. the barrier's ``epsilon``).
+
+    With ``stand_homotopy`` (default) a run within ``stand`` that stops before
+    converging (a failed line search, not the iteration limit) is followed by a
+    homotopy through the stand-free problem (:func:`stand_free_homotopy`, each of its two
+    runs with up to ``max_iter`` iterations), and the better feasible result is kept;
+    ``start["homotopy"]`` says what each run reached. Returns TrackingRun."""
     start = {}
     system, cost, eta0, resolved = tracking_problem(model, desired, dt, weights, tol=tol, min_tension=min_tension,
                                                     q0=q0, initial=initial, stand=stand, start_info=start)
@@ -547,7 +553,82 @@ def run_tracking(model, desired, dt, schedule=None, max_iter=100, observers=(), 
         options = {k: v for k, v in options.items() if k not in _BARRIER_OPTIONS}
     sched = schedule if isinstance(schedule, str) else list(schedule)
     result = problem.solve(eta0, schedule=sched, max_iter=max_iter, observers=observers, **options)
+    if stand_homotopy and stand is not None and constraints and not result.converged \
+            and result.iterations < max_iter:  # stopped by the method, not by the iteration limit
+        problem, result = stand_free_homotopy(system, cost, eta0, problem, result, stand, min_tension,
+                                              joint_limits, start, schedule=sched, max_iter=max_iter,
+                                              observers=observers, **options)
     return TrackingRun(model, system, desired, cost, eta0, result, resolved, problem, start)
+
+
+#: weight of the violation penalty (docs/constraints.md eq. 2.4) when the stand's rows
+#: are added to an optimum without them (:func:`stand_free_homotopy`): measured against the
+#: default 1e6 on the five problems of experiments/ipopt_hard_waves.py, 1e3 ended
+#: feasible and lower on four, 1e6 infeasible on two (docs/constraints.md §5)
+HOMOTOPY_FEASIBILITY_EPSILON = 1e3
+
+
+def stand_free_homotopy(system, cost, eta0, problem, result, stand, min_tension, joint_limits, start,
+                        observers=(), **options):
+    """A homotopy through the stand-free problem after a run within the stand that did
+    not converge (docs/constraints.md §5): optimize without the stand's rows from the
+    same start, then with them from that result (the violation penalty's weight at most
+    :data:`HOMOTOPY_FEASIBILITY_EPSILON`), and keep whichever feasible result tracks
+    better.
+
+    Parameters
+    ----------
+    system, cost : the run's DiscreteSystem and TrackingCost
+    eta0 : the run's initial trajectory
+    problem, result : the direct run's DiscreteProblem and its result
+    stand : Stand
+    min_tension, joint_limits : as for :func:`tracking_constraints`
+    start : dict
+        The run's start record; ``start["homotopy"]`` gets each run's iterations,
+        convergence, feasibility, tracking cost, time and message (``direct``,
+        ``without_stand``, ``within_stand``) and which was ``kept``.
+    observers : callables of the loop; the first iteration of each extra run carries a
+        note saying which it is
+    **options : the loop's and the barrier's options (:meth:`DiscreteProblem.solve`)
+
+    Returns
+    -------
+    (problem, result)
+        Of the kept run; its ``total_time`` is then that of all three runs.
+    """
+    def summary(prob, res):
+        return {"iterations": res.iterations, "converged": bool(res.converged), "time_s": float(res.total_time),
+                "feasible": bool(getattr(res, "feasible", True)), "tracking_cost": float(prob.tracking_cost(
+                    res.trajectory)), "message": res.message}
+
+    def announce(text):
+        said = []
+
+        def observer(record, prob, eta):
+            if not said:
+                record.fallbacks.insert(0, text)
+                said.append(True)
+        return observer
+
+    direct = summary(problem, result)
+    rows = tracking_constraints(system, None, min_tension, joint_limits)
+    free = tracking_optimizer(system, cost, rows)
+    free_options = options if rows else {k: v for k, v in options.items() if k not in _BARRIER_OPTIONS}
+    res_free = free.solve(eta0, observers=[announce("homotopy: the run within the stand did not converge, "
+                                                    "optimizing without the stand first"), *observers],
+                          **free_options)
+    full = tracking_optimizer(system, cost, tracking_constraints(system, stand, min_tension, joint_limits))
+    opts = dict(options, feasibility_epsilon=min(options.get("feasibility_epsilon", np.inf),
+                                                 HOMOTOPY_FEASIBILITY_EPSILON))
+    res_full = full.solve(res_free.trajectory, observers=[announce("homotopy: adding the stand's limits"),
+                                                          *observers], **opts)
+    within = summary(full, res_full)
+    keep = within["feasible"] and (not direct["feasible"] or within["tracking_cost"] < direct["tracking_cost"])
+    start["homotopy"] = {"direct": direct, "without_stand": summary(free, res_free), "within_stand": within,
+                         "kept": "within_stand" if keep else "direct"}
+    kept = (full, res_full) if keep else (problem, result)
+    kept[1].total_time = result.total_time + res_free.total_time + res_full.total_time  # all three runs
+    return kept
 
 
 #: options of :func:`vitraj.optimize.barrier.solve_with_barrier` beyond the loop's

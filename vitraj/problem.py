@@ -81,7 +81,7 @@ DEFAULTS = {
     "constraints": {"min_tension": "auto", "stand": "auto", "joint_limits": True},
     "initial": {"pose": "auto", "hold": 0.1, "follow": False},
     "optimizer": {"schedule": "auto", "max_iter": 100, "atol": float(_LOOP_DEFAULTS.get("atol", 1e-9)),
-                  "rtol": float(_LOOP_DEFAULTS.get("rtol", 1e-8)), "integrator_tol": 1e-11},
+                  "rtol": float(_LOOP_DEFAULTS.get("rtol", 1e-8)), "integrator_tol": 1e-11, "stand_homotopy": True},
     "barrier": dict(_BARRIER_DEFAULTS),
     "continuous": {"rtol": 1e-7, "baumgarte": [5.0, 5.0]},
 }
@@ -318,6 +318,7 @@ def _validate(data: dict, origins: _Origins, base: Path) -> dict:
     for name in ("atol", "rtol"):
         opt[name] = c.number(o, name, "optimizer", DEFAULTS["optimizer"][name], nonneg=True)
     opt["integrator_tol"] = c.positive(o, "integrator_tol", "optimizer", DEFAULTS["optimizer"]["integrator_tol"])
+    opt["stand_homotopy"] = c.boolean(o, "stand_homotopy", "optimizer", default=True)
 
     b = tables["barrier"]
     db = DEFAULTS["barrier"]

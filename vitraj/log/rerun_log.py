@@ -78,7 +78,9 @@ class IterationLog:
         problem, eta :
             The problem and the current trajectory (unused).
         """
-        self.records.append({"iteration": int(record.iteration), "cost": float(record.cost),
+        # numbered across the runs it sees (a homotopy's three runs follow one another on
+        # the recording's timeline instead of overlapping); one run: its own numbers
+        self.records.append({"iteration": len(self.records), "cost": float(record.cost),
                              "dgz": float(record.dgz), "method": str(record.method),
                              "step": float(record.step), "backtracks": int(record.backtracks),
                              "time": float(record.time),

@@ -99,8 +99,10 @@ META = {
     "final_objective": "the optimizer's cost (tracking + barrier)", "barrier_cost": "their difference",
     "initial_cost": "tracking cost of the initial trajectory",
     "initial": "which start the run took (start: desired, string-held, given, held or quasi-static; "
-               "vitraj.pipeline.TrackingRun) and the tracking costs of the candidates compared (candidates)",
-    "optimizer_time_s": "optimizer wall time [s]",
+               "vitraj.pipeline.TrackingRun), the tracking costs of the candidates compared (candidates), and "
+               "after a run within a stand that did not converge the homotopy through the stand-free problem "
+               "(homotopy: direct, without_stand, within_stand, kept)",
+    "optimizer_time_s": "optimizer wall time [s] (after a homotopy, of its three runs)",
     "strings": "per string: min_tension_N, max_tension_N, pushing_s",
     "stand": "the stand file the inputs are kept within, or null",
     "stand_hash": "SHA-256 of that stand file, or null",
