@@ -213,3 +213,16 @@ def test_a_keyframe_channel_the_mapping_does_not_use_is_noted(tmp_path, capsys):
                  "--out", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
     assert "waving_arm.map.toml maps no channel 'wrist' of extra.anim.toml (it maps shoulder, elbow)" in out
+
+
+def test_no_homotopy_flag_sets_the_problem_key():
+    """--no-homotopy is optimizer.stand_homotopy = false in the problem the run records
+    (and the default problem keeps it on)."""
+    from vitraj.cli import build_parser, optimize_problem
+
+    parser = build_parser()
+    on = optimize_problem(parser.parse_args(["optimize"]))
+    off = optimize_problem(parser.parse_args(["optimize", "--no-homotopy"]))
+    assert on["optimizer.stand_homotopy"] is True and off["optimizer.stand_homotopy"] is False
+    assert {k: v for k, v in off.data["optimizer"].items() if k != "stand_homotopy"} == \
+        {k: v for k, v in on.data["optimizer"].items() if k != "stand_homotopy"}

@@ -204,6 +204,8 @@ def optimize_problem(args):
     if args.hold is not None:
         values.update({"initial.pose": "hold", "initial.hold": args.hold})
         labels.update({"initial.pose": "--hold", "initial.hold": "--hold"})
+    if getattr(args, "no_homotopy", False):
+        values["optimizer.stand_homotopy"], labels["optimizer.stand_homotopy"] = False, "--no-homotopy"
     if args.follow:
         if args.hold is None and base["initial.pose"] != "hold":
             raise UsageError("--follow needs a string-held start (--hold N)")
@@ -477,6 +479,9 @@ def build_parser():
     s.add_argument("--min-tension", type=_min_tension, default=None, metavar="N|none",
                    help=f"keep every string's tension at least N newtons: strings only pull (default: the "
                         f"problem's, {DEFAULT_MIN_TENSION} N; 'none': strings may push)")
+    s.add_argument("--no-homotopy", action="store_true",
+                   help="when the run within the stand fails, do not try again through the stand-free problem "
+                        "(optimizer.stand_homotopy = false)")
     s.add_argument("--out", default="out/optimize", help="output directory (default out/optimize)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     common(s)
