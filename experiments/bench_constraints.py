@@ -93,6 +93,7 @@ def run_case(name, anim, stand, min_tension, acc=1e-3, dt=0.01, max_iter=150):
         "case": name, "animation": str(Path(anim).relative_to(ROOT)), "stand": stand is not None,
         "min_tension_N": min_tension, "acceleration_weight": acc, "converged": bool(res.converged),
         "feasible": bool(getattr(res, "feasible", True)), "iterations": res.iterations,
+        "homotopy": run.start.get("homotopy"),  # the three runs when it took one
         "stages": len(getattr(res, "stages", [])), "optimizer_time_s": res.total_time, "wall_s": wall,
         "tracking_cost": float(run.problem.tracking_cost(res.trajectory)),
         "rms_rad": np.sqrt(np.mean((X[:, :2] - desired.q[:, :2]) ** 2, axis=0)).tolist(),
@@ -102,6 +103,12 @@ def run_case(name, anim, stand, min_tension, acc=1e-3, dt=0.01, max_iter=150):
         "replay_min_tension_N": replay.min_tension.get("string", float("nan")),
         "replay_failed": replay.failed,
     }
+
+
+def _homotopy_text(h) -> str:
+    """The table's account of a homotopy (``initial.homotopy``): the kept run and the
+    iterations of all three; empty when the run took none."""
+    return "" if not h else f"{h['kept']}, {h['iterations_total']} in all"
 
 
 def main(argv=None):
@@ -122,7 +129,7 @@ def main(argv=None):
             cases.append((f"{w}, stand", WAVES / f"{w}.anim.toml", stand, DEFAULT_MIN_TENSION, 1e-3))
     rows = []
     print(f"{'case':26s} {'conv':>4s} {'iter':>4s} {'stg':>3s} {'time s':>7s} {'cost':>10s} "
-          f"{'rms rad':>13s} {'min T N':>8s} {'replay':>8s} {'prefl':>5s} {'viol':>7s}")
+          f"{'rms rad':>13s} {'min T N':>8s} {'replay':>8s} {'prefl':>5s} {'viol':>7s}  homotopy (kept, iterations)")
     for name, anim, st, tmin, acc in cases:
         r = run_case(name, anim, st, tmin, acc)
         rows.append(r)
@@ -130,7 +137,7 @@ def main(argv=None):
               f"{r['optimizer_time_s']:7.2f} {r['tracking_cost']:10.4g} "
               f"{r['rms_rad'][0]:6.3f}/{r['rms_rad'][1]:6.3f} {r['min_tension_found_N']:8.3f} "
               f"{r['replay_min_tension_N']:8.3f} "
-              f"{r['preflight_violations']:5d} {r['worst_violation']:7.3g}", flush=True)
+              f"{r['preflight_violations']:5d} {r['worst_violation']:7.3g}  {_homotopy_text(r['homotopy'])}", flush=True)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"benchmark": "bench_constraints", "python": platform.python_version(),

@@ -8,7 +8,10 @@ returns to rest at a duration of 3-6 s; Bezier interpolation with automatic hand
 Seed ``s`` of ``numpy.random.default_rng(100 + s)`` makes case ``s``; the files are
 written to ``--keep DIR`` if asked. Every case runs as ``vitraj optimize`` does
 (``vitraj.pipeline.run_tracking``: dt 0.01 s, every string pulling at least the default 0.5 N, within
-the bundled stand ``models/stand_marionette_arm.toml``, at most 100 iterations).
+the bundled stand ``models/stand_marionette_arm.toml``, at most 100 iterations a run; a run
+that fails within the stand is followed by the homotopy through the stand-free problem,
+whose runs have 100 each, and the row gives the kept run with ``homotopy``: which run was
+kept and the iterations of all, ``initial.homotopy`` of ``result.json``).
 
 Each row: converged, feasible (every constraint row holds), iterations, optimizer time,
 tracking cost, the smallest string
@@ -105,6 +108,7 @@ def run_case(seed, model, stand, keep=None, min_tension=DEFAULT_MIN_TENSION):
     return {"seed": seed, "duration_s": desired.N * dt, "converged": bool(res.converged),
             "feasible": bool(getattr(res, "feasible", True)),
             "iterations": res.iterations, "optimizer_time_s": res.total_time,
+            "homotopy": run.start.get("homotopy"),  # the three runs when it took one
             "tracking_cost": float(run.problem.tracking_cost(res.trajectory)), "min_tension_N": float(T),
             "replay_min_tension_N": min(replay.min_tension.values(), default=float("nan")),
             "replay_failed": replay.failed,
@@ -135,7 +139,9 @@ def main(argv=None):
         rows.append(r)
         print(f"{seed:4d} {r['duration_s']:4.1f} {'yes' if r['converged'] else 'no':>4s} {r['iterations']:4d} "
               f"{r['optimizer_time_s']:7.2f} {r['tracking_cost']:9.4g} {r['min_tension_N']:7.3f} "
-              f"{r['replay_min_tension_N']:7.3f} {r['cubic_replay_min_tension_N']:8.3f}", flush=True)
+              f"{r['replay_min_tension_N']:7.3f} {r['cubic_replay_min_tension_N']:8.3f}"
+              + (f"  homotopy: kept {r['homotopy']['kept']}, {r['homotopy']['iterations_total']} iterations in all"
+                 if r["homotopy"] else ""), flush=True)
     conv = [r for r in rows if r["converged"]]
     feasible = sum(r["feasible"] for r in rows)
     summary = {

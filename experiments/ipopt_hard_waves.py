@@ -43,6 +43,7 @@ from vitraj.animation.mapping import desired_trajectory  # noqa: E402
 from vitraj.model.files import load_model  # noqa: E402
 from vitraj.optimize.constraints import DEFAULT_MIN_TENSION  # noqa: E402
 from vitraj.pipeline import (  # noqa: E402
+    homotopy_applies,
     stand_free_homotopy,
     tracking_constraints,
     tracking_optimizer,
@@ -71,7 +72,7 @@ def run_case(case, model, stand, tmp):
         res = prob.solve(eta0, schedule="newton", max_iter=150)
         t_v = time.perf_counter() - t0
         homotopy = {}
-        if not res.converged and res.iterations < 150:  # what vitraj optimize does next
+        if homotopy_applies(res, stand, prob.barrier.constraints):  # what vitraj optimize does next
             hprob, hres = stand_free_homotopy(system, cost, eta0, prob, res, stand, DEFAULT_MIN_TENSION, True,
                                               homotopy, schedule="newton", max_iter=150)
         else:

@@ -297,8 +297,8 @@ def test_held_start_below_the_floor_is_named_before_the_run(tmp_path):
     tension = result.meta["hold"]["tensions_N"]["string"]
     assert 0.1 <= tension < 9.0  # held at the hold, below the floor
     assert notes == [f"note: the start's string pulls {tension:.3g} N, below the 9 N floor (the hold asks for "
-                     "0.1 N): the run starts infeasible and must first raise them, which may fail; a floor of at "
-                     "most the hold (--min-tension 0.1) starts within it"]
+                     "0.1 N): the run starts infeasible and must first raise the tension, which may fail; a floor "
+                     "of at most the hold (constraints.min_tension, --min-tension: 0.1 N or less) starts within it"]
     result, notes, lines = runs["within"]
     assert result.meta["hold"]["tensions_N"]["string"] >= 0.1 - 1e-9
     assert notes == [] and any(line.startswith("string-held start") for line in lines)

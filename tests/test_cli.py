@@ -86,6 +86,7 @@ def test_default_optimize_keeps_strings_pulling_within_the_stand(tmp_path, capsy
     assert prepare_sequence(load_result(out), stand).x.shape == (251, 2)
     assert meta["constraints"]["stages"][-1]["epsilon"] == pytest.approx(0.01)
     assert meta["constraints"]["full_stretch"] == []  # the string keeps its leverage throughout
+    assert "homotopy" not in meta["initial"]  # it converged: no second attempt
     # without the limits the raise sends the string origin beyond the carriage's end
     free = tmp_path / "free"
     assert main(["optimize", "--duration", "2.5", "--stand", "none", "--min-tension", "none",
@@ -150,6 +151,14 @@ def test_the_homotopy_is_told_on_the_console(capsys):
     _say_homotopy(args, run)
     out = capsys.readouterr().out
     assert "2952.24 after 100 (not converged, infeasible); kept the direct run: the homotopy ended infeasible" in out
+    run["within_stand"]["feasible"], run["within_stand"]["tracking_cost"] = True, 70000.0
+    _say_homotopy(args, run)
+    assert "kept the direct run: the homotopy ended with a higher tracking cost" in capsys.readouterr().out
+    _say_homotopy(args, {"direct": run["direct"], "error": "ValueError: boom", "kept": "direct"})
+    assert capsys.readouterr().out == (
+        "homotopy: within the stand the run ended at tracking cost 59944.7 after 35 iterations (not converged); "
+        "the second attempt failed (ValueError: boom), so the result above is that run's (result.json: "
+        "initial.homotopy)\n")
 
 
 def test_a_run_that_does_not_converge_says_so(tmp_path, capsys):

@@ -40,16 +40,22 @@ def gesture_11(tmp_path_factory):
     return model, desired, load_stand(models_dir() / "stand_marionette_arm.toml"), ref["ipopt_cost"]
 
 
-def _run(gesture, **kw):
+def _run(gesture, max_iter=150, **kw):
     model, desired, stand, _ = gesture
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return run_tracking(model, desired, 0.01, stand=stand, max_iter=150, **kw)
+        return run_tracking(model, desired, 0.01, stand=stand, max_iter=max_iter, **kw)
 
 
-def test_a_run_that_does_not_converge_within_the_stand_reaches_ipopts_optimum_through_the_homotopy(gesture_11):
+@pytest.fixture(scope="module")
+def homotopy_run(gesture_11):
+    return _run(gesture_11)
+
+
+def test_a_run_that_does_not_converge_within_the_stand_reaches_ipopts_optimum_through_the_homotopy(gesture_11,
+                                                                                                    homotopy_run):
     ipopt_cost = gesture_11[3]
-    run = _run(gesture_11)
+    run = homotopy_run
     h = run.start["homotopy"]
     # the direct run stops far from the optimum (a failed line search at 3.1 times its cost)
     assert not h["direct"]["converged"] and h["direct"]["feasible"]
@@ -69,10 +75,40 @@ def test_a_run_that_does_not_converge_within_the_stand_reaches_ipopts_optimum_th
     assert len(run.problem.barrier.constraints) == 2  # the tension and the stand's rows
 
 
-def test_without_the_homotopy_the_direct_run_is_the_result(gesture_11):
+def test_without_the_homotopy_the_direct_run_is_the_result(gesture_11, homotopy_run):
+    """stand_homotopy=False returns the direct run, the same run the homotopy recorded
+    (so the homotopy does not change the run before it)."""
     run = _run(gesture_11, stand_homotopy=False)
-    assert "homotopy" not in run.start and not run.result.converged
-    assert run.problem.tracking_cost(run.result.trajectory) > 3 * gesture_11[3]
+    direct = homotopy_run.start["homotopy"]["direct"]
+    assert "homotopy" not in run.start and not run.result.converged and not run.result.reached_max_iter
+    assert run.result.iterations == direct["iterations"] and run.result.message == direct["message"]
+    assert run.problem.tracking_cost(run.result.trajectory) == pytest.approx(direct["tracking_cost"], rel=1e-12)
+
+
+def test_a_run_stopped_by_the_iteration_limit_takes_no_homotopy(gesture_11):
+    """--max-iter keeps its meaning: a run that reaches it is not followed by more runs."""
+    run = _run(gesture_11, max_iter=5)
+    assert run.result.reached_max_iter and run.result.iterations == 5 and "homotopy" not in run.start
+
+
+def test_a_failing_second_attempt_keeps_the_direct_run(gesture_11):
+    """An error inside the homotopy's extra runs does not lose the direct result: it is
+    kept and the error recorded."""
+    from vitraj.pipeline import stand_free_homotopy, tracking_constraints, tracking_optimizer, tracking_problem
+
+    model, desired, stand, _ = gesture_11
+    system, cost, eta0, _ = tracking_problem(model, desired, 0.01, stand=stand)
+    problem = tracking_optimizer(system, cost, tracking_constraints(system, stand))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        direct = problem.solve(eta0, schedule="newton", max_iter=2)
+        start = {}
+        kept_problem, kept = stand_free_homotopy(system, cost, eta0, problem, direct, stand, 0.5, True, start,
+                                                 schedule="no such method", max_iter=2)
+    assert kept is direct and kept_problem is problem
+    h = start["homotopy"]
+    assert h["kept"] == "direct" and h["error"].startswith("ValueError: unknown descent method")
+    assert h["iterations_total"] == 2 and "within_stand" not in h
 
 
 def test_the_homotopy_without_other_constraints_runs_the_free_problem_unconstrained(tmp_path):
@@ -89,14 +125,22 @@ def test_the_homotopy_without_other_constraints_runs_the_free_problem_unconstrai
     assert [c.kind for c in rows] == ["stand"]
     problem = tracking_optimizer(system, cost, rows)
     options = {"schedule": "newton", "max_iter": 3, "epsilon": (100.0, 0.01)}
+    barriers = []
+
+    def watch(record, prob, eta):
+        barriers.append(prob.barrier)
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         direct = problem.solve(eta0, **options)
         start = {}
         kept_problem, kept = stand_free_homotopy(system, cost, eta0, problem, direct, stand, None, False, start,
-                                                 **options)
+                                                 observers=[watch], **options)
     h = start["homotopy"]
     assert h["without_stand"]["iterations"] == 3 and h["within_stand"]["iterations"] == 3
+    # the first three iterations were the stand-free run's, without a barrier; then the stand's
+    assert barriers[:3] == [None] * 3 and all(b is not None for b in barriers[3:]) and len(barriers) == 6
+    assert h["iterations_total"] == 9
     assert kept_problem.barrier is not None and [c.kind for c in kept_problem.barrier.constraints] == ["stand"]
     if h["kept"] == "direct":
         assert kept is direct and kept_problem is problem

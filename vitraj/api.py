@@ -561,8 +561,9 @@ def _execute(model, desired, settings, *, observers=(), say=None, model_path=Non
             if slack:
                 hold = settings["initial"]["hold"]
                 say(f"note: {slack}, below the {min_tension:g} N floor (the hold asks for {hold:g} N): the "
-                    f"run starts infeasible and must first raise them, which may fail; a floor of at most "
-                    f"the hold (--min-tension {hold:g}) starts within it")
+                    f"run starts infeasible and must first raise the tension, which may fail; a floor of at "
+                    f"most the hold (constraints.min_tension, --min-tension: {hold:g} N or less) starts "
+                    f"within it")
     opt = settings["optimizer"]
     schedule = [(s[0], s[1] if len(s) > 1 else None) for s in opt["schedule"]]
     loop = {"atol": opt["atol"], "rtol": opt["rtol"]}
@@ -599,8 +600,9 @@ def _execute(model, desired, settings, *, observers=(), say=None, model_path=Non
 
 def _below_floor(tensions: dict, floor: float) -> str:
     """``"the start's l_hand_string pulls 0.31 N, r_hand_string 0.224 N"`` for the strings
-    of ``tensions`` [N] below ``floor`` [N]; ``""`` when none is."""
-    low = [(n, t) for n, t in tensions.items() if t < floor]
+    of ``tensions`` [N] below ``floor`` [N] (with the tolerance a held start is accepted
+    with, :func:`~vitraj.dynamics.holding.hold_pose`); ``""`` when none is."""
+    low = [(n, t) for n, t in tensions.items() if t < floor * (1 - 1e-6) - 1e-12]
     if not low:
         return ""
     first, rest = low[0], low[1:]

@@ -240,8 +240,8 @@ def cmd_optimize(args):
 
     def progress(rec, prob, eta):
         started.append(rec.time)
-        done = len(started)
-        left = sum(started) / done * max(max_iter - done, 0)  # at the iteration limit
+        # at the iteration limit of this run (a homotopy's extra runs count their own)
+        left = sum(started) / len(started) * max(max_iter - rec.iteration - 1, 0)
         fb = _iteration_notes(rec.fallbacks, rec.method)
         _say(args, f"  iter {rec.iteration:3d}  {rec.method:12s}  cost {rec.cost:12.6g}  "
                    f"Dg.z {rec.dgz:11.3e}  step {rec.step:.3g}  backtracks {rec.backtracks}  "
@@ -251,10 +251,12 @@ def cmd_optimize(args):
     result = run(problem, observers=[progress, log], say=lambda msg: _say(args, msg))
     out = result.save(args.out, figures=not args.no_figures, history=log)
     meta = result.meta
+    homotopy = (meta.get("initial") or {}).get("homotopy")
+    in_all = f" ({homotopy['iterations_total']} in all, with the homotopy)" if homotopy else ""
     _say(args, f"{'converged' if result.converged else 'NOT converged'} ({meta['message']}) after "
-               f"{meta['iterations']} iterations in {meta['optimizer_time_s']:.3f} s of optimizer time; cost "
+               f"{meta['iterations']} iterations{in_all} in {meta['optimizer_time_s']:.3f} s of optimizer time; cost "
                f"{meta['initial_cost']:.6g} -> {meta['final_cost']:.6g}; wrote {out}")
-    _say_homotopy(args, (meta.get("initial") or {}).get("homotopy"))
+    _say_homotopy(args, homotopy)
     _say_strings(args, meta["strings"])
     cons = meta["constraints"]
     if not result.converged and (not cons["rows"] or cons["feasible"]):
@@ -280,13 +282,20 @@ def _say_homotopy(args, homotopy):
     :func:`vitraj.pipeline.run_tracking`), when the run took one."""
     if not homotopy:
         return
-    d, f, w = homotopy["direct"], homotopy["without_stand"], homotopy["within_stand"]
 
     def state(r):
         return ("converged" if r["converged"] else "not converged") + ("" if r["feasible"] else ", infeasible")
 
+    d = homotopy["direct"]
+    if "error" in homotopy:
+        _say(args, f"homotopy: within the stand the run ended at tracking cost {d['tracking_cost']:.6g} after "
+                   f"{d['iterations']} iterations ({state(d)}); the second attempt failed ({homotopy['error']}), "
+                   "so the result above is that run's (result.json: initial.homotopy)")
+        return
+    f, w = homotopy["without_stand"], homotopy["within_stand"]
     kept = ("kept: the result above" if homotopy["kept"] == "within_stand" else
-            "kept the direct run: the homotopy ended " + ("infeasible" if not w["feasible"] else "tracking worse"))
+            "kept the direct run: the homotopy ended " + ("infeasible" if not w["feasible"] else
+                                                         "with a higher tracking cost"))
     _say(args, f"homotopy: within the stand the run ended at tracking cost {d['tracking_cost']:.6g} after "
                f"{d['iterations']} iterations ({state(d)}); without the stand {f['tracking_cost']:.6g} after "
                f"{f['iterations']} ({state(f)}); from there within the stand {w['tracking_cost']:.6g} after "
@@ -362,8 +371,7 @@ def _say_constraints(args, cons, converged=True):
     what = ("the motion there is what the marionette can do, not what the animation asks" if converged else
             "the run did not converge, so the motion there is not necessarily the best the marionette can do")
     for (name, violated), runs in by_row.items():
-        total = sum(r["t_end"] - r["t_start"] for r in runs)
-        spans = ", ".join(f"{r['t_start']:.2f}-{r['t_end']:.2f} s" for r in runs[:4]) + (" ..." if len(runs) > 4 else "")
+        total, spans = _spans(runs)
         if violated:  # the error at the end says the result is not a marionette trajectory
             worst = -min(r["min_margin"] for r in runs)
             _say(args, f"violated: {name}, by up to {worst:.3g}, for {total:.2f} s ({spans})")
@@ -371,16 +379,23 @@ def _say_constraints(args, cons, converged=True):
             _say(args, f"at its limit: {name} for {total:.2f} s ({spans}); {what}")
 
 
+def _spans(runs, most=4):
+    """The total time [s] of intervals ``runs`` (dicts with ``t_start``, ``t_end``) and
+    the first ``most`` of them as text."""
+    total = sum(r["t_end"] - r["t_start"] for r in runs)
+    spans = ", ".join(f"{r['t_start']:.2f}-{r['t_end']:.2f} s" for r in runs[:most])
+    return total, spans + (" ..." if len(runs) > most else "")
+
+
 def _say_full_stretch(args, cons):
     """Name, per string, where the result holds it at full stretch
     (``constraints.full_stretch``): the chain straight along the string, the model's
     singular configuration, where the optimizer's steps become short."""
     by_string = {}
-    for r in cons.get("full_stretch", []):
+    for r in cons.get("full_stretch") or []:
         by_string.setdefault(r["string"], []).append(r)
     for name, runs in by_string.items():
-        total = sum(r["t_end"] - r["t_start"] for r in runs)
-        spans = ", ".join(f"{r['t_start']:.2f}-{r['t_end']:.2f} s" for r in runs[:4]) + (" ..." if len(runs) > 4 else "")
+        total, spans = _spans(runs)
         closest = min(r["min_slack_m"] for r in runs)
         _say(args, f"at full stretch: string '{name}' within {closest * 1e3:.2g} mm of it for {total:.2f} s "
                    f"({spans}): its hook's chain lies straight along it there, a singular pose where the string "

@@ -9,6 +9,7 @@ joints' limits (:mod:`vitraj.optimize.constraints`, :mod:`vitraj.optimize.barrie
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -549,22 +550,27 @@ def run_tracking(model, desired, dt, schedule=None, max_iter=100, observers=(), 
     problem = tracking_optimizer(system, cost, constraints)
     if schedule is None:
         schedule = "newton" if constraints else (("steepest", 4), ("newton", None))
-    if not constraints:  # the barrier's options mean nothing without constraints
-        options = {k: v for k, v in options.items() if k not in _BARRIER_OPTIONS}
+    options = _loop_options(options, constraints)
     sched = schedule if isinstance(schedule, str) else list(schedule)
     result = problem.solve(eta0, schedule=sched, max_iter=max_iter, observers=observers, **options)
-    if stand_homotopy and stand is not None and constraints and not result.converged \
-            and result.iterations < max_iter:  # stopped by the method, not by the iteration limit
+    if stand_homotopy and homotopy_applies(result, stand, constraints):
         problem, result = stand_free_homotopy(system, cost, eta0, problem, result, stand, min_tension,
                                               joint_limits, start, schedule=sched, max_iter=max_iter,
                                               observers=observers, **options)
     return TrackingRun(model, system, desired, cost, eta0, result, resolved, problem, start)
 
 
+def homotopy_applies(result, stand, constraints) -> bool:
+    """Whether :func:`run_tracking` follows a run with :func:`stand_free_homotopy`: it
+    ran within a ``stand`` (with ``constraints``) and stopped before converging for a
+    reason of the method (a failed line search), not at the iteration limit."""
+    return stand is not None and bool(constraints) and not result.converged and not result.reached_max_iter
+
+
 #: weight of the violation penalty (docs/constraints.md eq. 2.4) when the stand's rows
 #: are added to an optimum without them (:func:`stand_free_homotopy`): measured against the
-#: default 1e6 on the five problems of experiments/ipopt_hard_waves.py, 1e3 ended
-#: feasible and lower on four, 1e6 infeasible on two (docs/constraints.md §5)
+#: default 1e6 on the five problems of experiments/ipopt_hard_waves.py, 1e3 ended lower
+#: on three, equal on one, and both infeasible on bent_back (docs/constraints.md §5)
 HOMOTOPY_FEASIBILITY_EPSILON = 1e3
 
 
@@ -586,7 +592,9 @@ def stand_free_homotopy(system, cost, eta0, problem, result, stand, min_tension,
     start : dict
         The run's start record; ``start["homotopy"]`` gets each run's iterations,
         convergence, feasibility, tracking cost, time and message (``direct``,
-        ``without_stand``, ``within_stand``) and which was ``kept``.
+        ``without_stand``, ``within_stand``), which was ``kept``, and
+        ``iterations_total``; when one of the extra runs raises, ``error`` and the
+        direct run is kept.
     observers : callables of the loop; the first iteration of each extra run carries a
         note saying which it is
     **options : the loop's and the barrier's options (:meth:`DiscreteProblem.solve`)
@@ -613,19 +621,26 @@ def stand_free_homotopy(system, cost, eta0, problem, result, stand, min_tension,
     direct = summary(problem, result)
     rows = tracking_constraints(system, None, min_tension, joint_limits)
     free = tracking_optimizer(system, cost, rows)
-    free_options = options if rows else {k: v for k, v in options.items() if k not in _BARRIER_OPTIONS}
-    res_free = free.solve(eta0, observers=[announce("homotopy: the run within the stand did not converge, "
-                                                    "optimizing without the stand first"), *observers],
-                          **free_options)
-    full = tracking_optimizer(system, cost, tracking_constraints(system, stand, min_tension, joint_limits))
-    opts = dict(options, feasibility_epsilon=min(options.get("feasibility_epsilon", np.inf),
-                                                 HOMOTOPY_FEASIBILITY_EPSILON))
-    res_full = full.solve(res_free.trajectory, observers=[announce("homotopy: adding the stand's limits"),
-                                                          *observers], **opts)
+    t0 = time.perf_counter()
+    try:
+        res_free = free.solve(eta0, observers=[announce("homotopy: the run within the stand did not converge, "
+                                                        "optimizing without the stand first"), *observers],
+                              **_loop_options(options, rows))
+        full = tracking_optimizer(system, cost, tracking_constraints(system, stand, min_tension, joint_limits))
+        opts = dict(options, feasibility_epsilon=min(options.get("feasibility_epsilon", np.inf),
+                                                     HOMOTOPY_FEASIBILITY_EPSILON))
+        res_full = full.solve(res_free.trajectory, observers=[announce("homotopy: adding the stand's limits"),
+                                                              *observers], **opts)
+    except Exception as exc:  # noqa: BLE001 - a failed second attempt must not lose the first result
+        start["homotopy"] = {"direct": direct, "error": f"{type(exc).__name__}: {exc}", "kept": "direct",
+                             "iterations_total": direct["iterations"]}
+        result.total_time += time.perf_counter() - t0
+        return problem, result
     within = summary(full, res_full)
     keep = within["feasible"] and (not direct["feasible"] or within["tracking_cost"] < direct["tracking_cost"])
     start["homotopy"] = {"direct": direct, "without_stand": summary(free, res_free), "within_stand": within,
-                         "kept": "within_stand" if keep else "direct"}
+                         "kept": "within_stand" if keep else "direct",
+                         "iterations_total": result.iterations + res_free.iterations + res_full.iterations}
     kept = (full, res_full) if keep else (problem, result)
     kept[1].total_time = result.total_time + res_free.total_time + res_full.total_time  # all three runs
     return kept
@@ -634,6 +649,12 @@ def stand_free_homotopy(system, cost, eta0, problem, result, stand, min_tension,
 #: options of :func:`vitraj.optimize.barrier.solve_with_barrier` beyond the loop's
 _BARRIER_OPTIONS = ("epsilon", "shrink", "delta0", "delta_shrink", "max_infeasible_stages", "stage_tol",
                     "feasibility_epsilon")
+
+
+def _loop_options(options, constraints):
+    """``options`` for a solve with ``constraints``: without any, the barrier's options
+    mean nothing and are dropped."""
+    return dict(options) if constraints else {k: v for k, v in options.items() if k not in _BARRIER_OPTIONS}
 
 
 def continuous_tracking_problem(model, desired, weights=None, integration_rtol=1e-7, baumgarte=(5.0, 5.0),
@@ -700,8 +721,7 @@ def run_tracking_continuous(model, desired, schedule=None, max_iter=100, weights
     constraints = problem.barrier is not None
     if schedule is None:
         schedule = (("quasi-newton", 2), ("newton", None))
-    if not constraints:  # the barrier's options mean nothing without constraints
-        options = {k: v for k, v in options.items() if k not in _BARRIER_OPTIONS}
+    options = _loop_options(options, constraints)
     sched = schedule if isinstance(schedule, str) else list(schedule)
     result = problem.solve(eta0, schedule=sched, max_iter=max_iter, observers=observers, **options)
     return TrackingRun(model, problem, desired, cost, eta0, result, weights.resolved(model, desired), problem)

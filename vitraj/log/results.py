@@ -93,7 +93,8 @@ META = {
     "animation": "animation file", "mapping": "mapping or retarget file",
     "dt": "time step [s]", "method": "discrete or continuous", "start_s": "animation time at t = 0 [s]",
     "weights": "every cost weight per name, per second (docs/units.md)",
-    "schedule": "descent method of each iteration", "iterations": "number of iterations",
+    "schedule": "descent method of each iteration",
+    "iterations": "number of iterations (of the kept run after a homotopy; initial.homotopy has each run's)",
     "converged": "bool", "message": "why the optimizer stopped",
     "final_cost": "tracking cost of the result (without the barrier)",
     "final_objective": "the optimizer's cost (tracking + barrier)", "barrier_cost": "their difference",
@@ -107,7 +108,7 @@ META = {
     "stand": "the stand file the inputs are kept within, or null",
     "stand_hash": "SHA-256 of that stand file, or null",
     "constraints": "what was imposed, feasible, worst_violation, barrier stages, active intervals, "
-                   "full_stretch (where a string is at full stretch, discrete only)",
+                   "full_stretch (where a string is at full stretch; null for continuous runs)",
     "discretization": "the replay on a finer step (vitraj.dynamics.replay), discrete only",
     "retarget": "retargeting summary or null", "hold": "string-held start summary or null",
     "problem": "the full resolved problem (vitraj.problem), or null for runs not made from one",
@@ -382,8 +383,8 @@ def constraints_meta(run, min_tension, stand) -> dict:
             "feasible": True, "worst_violation": {}, "stages": [], "active": [], "full_stretch": []}
     eta = run.result.trajectory
     system = getattr(run, "system", None)
-    if isinstance(system, DiscreteSystem):  # the singular configuration (docs/constraints.md §5)
-        meta["full_stretch"] = full_stretch_intervals(system, eta)
+    # the singular configuration (docs/constraints.md §5); null where not computed
+    meta["full_stretch"] = full_stretch_intervals(system, eta) if isinstance(system, DiscreteSystem) else None
     if barrier is None:
         return meta
     worst = barrier.worst(eta)

@@ -81,6 +81,8 @@ class OptimizationResult:
     converged : bool
     message : str
     total_time : float (s)
+    reached_max_iter : bool
+        The loop stopped at ``max_iter`` rather than for a reason of the method.
     """
 
     trajectory: object
@@ -90,6 +92,7 @@ class OptimizationResult:
     converged: bool
     message: str
     total_time: float
+    reached_max_iter: bool = False
 
     @property
     def iterations(self) -> int:
@@ -179,11 +182,13 @@ def optimize(problem, eta0, schedule="quasi-newton", max_iter=50, atol=1e-9, rto
     acceptable = getattr(problem, "acceptable", None)
     continuation = getattr(problem, "continuation", None)
     correct = getattr(problem, "correct", None)
+    at_limit = False
     for i in range(max_iter + 1):
         t_it = time.perf_counter()
         lin = problem.linearize(eta)
         gains = problem.projection_gains(eta, lin)
         if i == max_iter:
+            at_limit = True
             break
         wanted = sched.method(i)
         fallbacks = []
@@ -266,7 +271,7 @@ def optimize(problem, eta0, schedule="quasi-newton", max_iter=50, atol=1e-9, rto
     if not converged:
         warnings.warn(f"optimization did not converge: {message}; returning the best admissible "
                       "trajectory found", OptimizationWarning, stacklevel=2)
-    return OptimizationResult(eta, gains, g, history, converged, message, total)
+    return OptimizationResult(eta, gains, g, history, converged, message, total, reached_max_iter=at_limit)
 
 
 def _direction(problem, eta, lin, gains, wanted, fallbacks):
