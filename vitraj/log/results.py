@@ -380,7 +380,7 @@ def constraints_meta(run, min_tension, stand) -> dict:
     meta = {"min_tension_N": min_tension, "stand": None if stand is None else stand.name,
             "joint_limits": {k: list(v) for k, v in run.model.config_limits.items()},
             "rows": [] if barrier is None else [n for c in barrier.constraints for n in c.names],
-            "feasible": True, "worst_violation": {}, "stages": [], "active": [], "full_stretch": []}
+            "feasible": True, "worst_violation": {}, "stages": [], "active": []}
     eta = run.result.trajectory
     system = getattr(run, "system", None)
     # the singular configuration (docs/constraints.md §5); null where not computed

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .constraints import step_runs
 from .pronto import OptimizationWarning, optimize
 
 __all__ = ["beta", "Barrier", "BarrierStage", "Continuation", "conclude", "solve_with_barrier"]
@@ -240,11 +241,7 @@ class Barrier:
             vals = c.values(eta)
             hit = np.isfinite(x) & (x <= active)
             for j in range(c.m):
-                steps = np.flatnonzero(hit[:, j])
-                if not steps.size:
-                    continue
-                breaks = np.flatnonzero(np.diff(steps) > 1)
-                for run in np.split(steps, breaks + 1):
+                for run in step_runs(hit[:, j]):
                     t0, t1 = run[0] * self.dt, (run[-1] + 1) * self.dt
                     if t1 - t0 < min_duration:
                         continue

@@ -43,7 +43,7 @@ from ..dynamics.strings import string_rows
 
 __all__ = ["DEFAULT_MIN_TENSION", "TensionLimit", "LinearLimits", "ReachLimit", "ConfigurationLimits",
            "axis_limits", "stand_limits", "configuration_limits", "chain_reach", "reach_limits", "unreachable_start",
-           "FULL_STRETCH_FRACTION", "full_stretch_intervals"]
+           "FULL_STRETCH_FRACTION", "full_stretch_intervals", "step_runs"]
 
 #: default floor on every string's tension [N]: strings only pull. The floor bounds the
 #: tension averaged over each step; 0.5 N leaves room for its variation within a 10 ms step,
@@ -438,6 +438,13 @@ def reach_limits(system, scale_fraction=0.2, margin=0.0) -> ReachLimit | None:
 FULL_STRETCH_FRACTION = 0.01
 
 
+def step_runs(hit) -> list:
+    """The runs of consecutive steps where the boolean (N,) ``hit`` is true, as arrays of
+    step indices (``[]`` when none is)."""
+    steps = np.flatnonzero(hit)
+    return np.split(steps, np.flatnonzero(np.diff(steps) > 1) + 1) if steps.size else []
+
+
 def full_stretch_intervals(system, eta, fraction=FULL_STRETCH_FRACTION) -> list:
     """Where a string of ``eta`` is within ``fraction`` of its chain's reach of full
     stretch (the first row of :class:`ReachLimit`: the chain almost straight along the
@@ -454,10 +461,7 @@ def full_stretch_intervals(system, eta, fraction=FULL_STRETCH_FRACTION) -> list:
     slack = rows.values(eta)[:, 0::2]
     out = []
     for j, s in enumerate(rows.strings):
-        steps = np.flatnonzero(slack[:, j] < fraction * rows.reach[j])
-        if not steps.size:
-            continue
-        for run in np.split(steps, np.flatnonzero(np.diff(steps) > 1) + 1):
+        for run in step_runs(slack[:, j] < fraction * rows.reach[j]):
             out.append({"string": s.name, "t_start": float(run[0] * system.dt), "t_end": float((run[-1] + 1) * system.dt),
                         "min_slack_m": float(slack[run, j].min()), "reach_m": float(rows.reach[j])})
     return sorted(out, key=lambda r: (r["t_start"], r["string"]))
